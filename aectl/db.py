@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 from sqlalchemy import (Boolean, Float, ForeignKey, Index, Integer, LargeBinary, String, Text,
-                        UniqueConstraint, create_engine, event, func)
+                        UniqueConstraint, create_engine, event, inspect, select)
 from sqlalchemy.engine import Engine
 from sqlalchemy.ext.compiler import compiles
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
@@ -200,8 +200,6 @@ def init_schema(engine: Engine) -> None:
     Only ``aectl db init`` and ``aectl sweep create`` call this: workers only check the version, so
     many workers starting at once never race to create tables.
     """
-    from sqlalchemy import inspect, select
-
     try:
         if inspect(engine).has_table(SchemaInfo.__tablename__):
             check_schema(engine)
@@ -217,8 +215,6 @@ def init_schema(engine: Engine) -> None:
 
 def check_schema(engine: Engine) -> None:
     """Raise DatabaseError unless the database holds a schema this aectl understands."""
-    from sqlalchemy import select
-
     try:
         with engine.connect() as conn:
             version = conn.execute(select(SchemaInfo.value).where(SchemaInfo.key == "schema_version")).scalar()

@@ -63,8 +63,8 @@ def open_queue(url: str | None = None, *, read_only: bool = False) -> Engine:
     if url.startswith("sqlite"):
         path = url.split(":///", 1)[-1].split("?", 1)[0]
         if path and path != ":memory:" and not path.startswith("file:") and not os.path.exists(path):
-            raise DatabaseError(f"no aectl database at {path}; run `aectl db init` or "
-                                "`aectl sweep create` first")
+            raise DatabaseError(f"no aectl database at {path}; create one with `aectl sweep create` "
+                                "or point --db / AECTL_DB at yours")
     engine = make_engine(url, read_only=read_only)
     check_schema(engine)
     return engine

@@ -314,8 +314,11 @@ class Run:
         if self.on_progress:
             self.on_progress(step, self.protocol["train_steps"])
 
-    def begin(self) -> None:
-        self.record_evaluation(0)
+    def begin(self, evaluate: bool = True) -> None:
+        """The step-0 evaluation and the first reset (``evaluate=False``: the reset only, for probes
+        that time training steps and never report a result)."""
+        if evaluate:
+            self.record_evaluation(0)
         self.obs, _ = self.env.reset()
         self.agent.start_episode()
         self.started = True

@@ -1,8 +1,9 @@
 """Sweeps: a TOML file (or a preset of the study) expanded into run configurations and jobs.
 
     load_sweep("bimodal-ae")       preset name or path -> SweepSpec (structure checked, one-line errors)
-    plan_sweep(spec, runs=3)       every list in params / env_kwargs swept as a Cartesian product; every
-                                   RunConfig built and validated before anything touches a database
+    plan_sweep(spec, runs=3)       every list in params / env_kwargs swept as a Cartesian product (thinned
+                                   by grid_stride); every RunConfig built and validated before anything
+                                   touches a database
     create_sweep(engine, plan)     sweep, configs, members and jobs inserted idempotently, in one
                                    transaction: creating twice adds nothing, a larger grid or more runs
                                    adds only the new jobs, a config shared by two sweeps shares its jobs
@@ -90,7 +91,7 @@ class Member:
 class SweepPlan:
     name: str
     spec: SweepSpec
-    scale: dict                    # overrides: {"runs": .., "train_steps": ..}
+    scale: dict                    # overrides: {"runs": .., "train_steps": .., "grid_stride": ..}
     members: tuple[Member, ...]
 
     @property
@@ -298,15 +299,28 @@ def expand_grid(table: dict[str, Any]) -> list[dict[str, Any]]:
     return [dict(zip([k for k, _ in axes], combo)) for combo in itertools.product(*[v for _, v in axes])]
 
 
+def coarsen(table: dict[str, Any], stride: int | None) -> dict[str, Any]:
+    """Every swept list thinned to its values 0, k, 2k, ... (the first value is always kept).
+
+    On the study's grids of 1-5 steps (1e-3, 5e-3, 1e-2, ...) a stride of 2 keeps the powers of
+    ten: 4 of 7 values, 16 of 49 settings of a two-parameter grid.
+    """
+    if not stride or stride == 1:
+        return table
+    return {key: value[::stride] if isinstance(value, list) else value for key, value in table.items()}
+
+
 def plan_sweep(spec: SweepSpec, *, runs: int | None = None, train_steps: int | None = None,
-               name: str | None = None) -> SweepPlan:
+               grid_stride: int | None = None, name: str | None = None) -> SweepPlan:
     """Build and validate every RunConfig of the sweep; nothing is written anywhere.
 
     ``runs`` replaces every experiment's number of runs; ``train_steps`` replaces every experiment's
-    training length (which makes new configurations: the protocol is part of a config's identity).
+    training length (which makes new configurations: the protocol is part of a config's identity);
+    ``grid_stride`` keeps every k-th value of each swept list (see ``coarsen``).
     """
     runs = _positive_int(runs, "--runs")
     train_steps = _positive_int(train_steps, "--train-steps")
+    grid_stride = _positive_int(grid_stride, "--grid-stride")
     if name is not None and not NAME_PATTERN.match(name):
         raise SweepError(f"--name: must be letters, digits and . _ + -, got {name!r}")
     members: dict[tuple[str, str], Member] = {}
@@ -315,8 +329,8 @@ def plan_sweep(spec: SweepSpec, *, runs: int | None = None, train_steps: int | N
         if train_steps is not None:
             protocol["train_steps"] = train_steps
         seeds = runs or experiment.runs or spec.runs or DEFAULT_RUNS.get(experiment.env, FALLBACK_RUNS)
-        for env_kwargs in expand_grid(experiment.env_kwargs):
-            for params in expand_grid(experiment.params):
+        for env_kwargs in expand_grid(coarsen(experiment.env_kwargs, grid_stride)):
+            for params in expand_grid(coarsen(experiment.params, grid_stride)):
                 try:
                     config = RunConfig.build(experiment.agent, experiment.env, params, env_kwargs,
                                              protocol, experiment.env_id)
@@ -329,7 +343,9 @@ def plan_sweep(spec: SweepSpec, *, runs: int | None = None, train_steps: int | N
                 key = (member.label, member.config_id)
                 if key not in members or members[key].runs < seeds:
                     members[key] = member
-    scale = {key: value for key, value in (("runs", runs), ("train_steps", train_steps)) if value}
+    # A stride of 1 is the grid as defined: it is not a scale, and must not make a second sweep.
+    scale = {key: value for key, value in (("runs", runs), ("train_steps", train_steps),
+                                           ("grid_stride", grid_stride if grid_stride != 1 else None)) if value}
     return SweepPlan(name or spec.name, spec, scale, tuple(members.values()))
 
 
@@ -351,10 +367,11 @@ class CreateSummary:
 
 
 def create_sweep(engine: Engine, plan: SweepPlan | SweepSpec, *, runs: int | None = None,
-                 train_steps: int | None = None, name: str | None = None) -> CreateSummary:
+                 train_steps: int | None = None, grid_stride: int | None = None,
+                 name: str | None = None) -> CreateSummary:
     """Insert the sweep and whatever of it is missing, in one transaction (creates the schema if needed)."""
     if isinstance(plan, SweepSpec):
-        plan = plan_sweep(plan, runs=runs, train_steps=train_steps, name=name)
+        plan = plan_sweep(plan, runs=runs, train_steps=train_steps, grid_stride=grid_stride, name=name)
     init_schema(engine)
     with queue.write_transaction(engine) as conn:
         now = conn.execute(select(db_now())).scalar_one()

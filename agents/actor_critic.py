@@ -30,7 +30,7 @@ from torch.nn import functional as F
 
 from agents.base import Agent, obs_tensor
 from agents.mixture import GaussianMixture, MixturePolicyHead
-from agents.networks import StateActionQ, StateLayer, adam, soft_update
+from agents.networks import StateActionQ, StateLayer, adam, descend, soft_update
 from agents.params import AgentParams, param
 from agents.registry import register
 from agents.replay import Batch
@@ -106,10 +106,7 @@ class ActorCritic(Agent):
             next_q = self.critic_target(batch.next_obs, next_action)
             target = batch.rewards + self.params.gamma * batch.not_done * next_q
         loss = F.mse_loss(self.critic(batch.obs, batch.actions), target)
-        self.critic_optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        self.critic_optimizer.step()
-        return loss.item()
+        return descend(self.critic_optimizer, loss)
 
     def update_actor(self, obs: torch.Tensor) -> float:
         policy = self.actor(obs)
@@ -119,7 +116,4 @@ class ActorCritic(Agent):
         # The first sample is the action whose likelihood moves; all N form its baseline.
         log_prob = policy.log_prob(actions[:, :1])[:, 0]
         loss = -(advantage * log_prob).mean()
-        self.actor_optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        self.actor_optimizer.step()
-        return loss.item()
+        return descend(self.actor_optimizer, loss)

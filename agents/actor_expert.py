@@ -28,7 +28,7 @@ from torch.nn import functional as F
 from agents.ascent import ascend_q
 from agents.base import Agent, obs_tensor
 from agents.mixture import GaussianMixture, MixturePolicyHead
-from agents.networks import LateFusionQ, StateLayer, adam, soft_update
+from agents.networks import LateFusionQ, StateLayer, adam, descend, soft_update
 from agents.params import AgentParams, param
 from agents.picnn_network import PICNNHead
 from agents.registry import register
@@ -160,7 +160,7 @@ class ActorExpert(Agent):
         with torch.no_grad():
             target = batch.rewards + self.params.gamma * batch.not_done * self.target.q(batch.next_obs, next_action)
         loss = F.mse_loss(self.net.q(batch.obs, batch.actions), target)
-        self.step(self.expert_optimizer, loss)
+        descend(self.expert_optimizer, loss)
         if self.net.concave:
             self.net.expert.project()
         return loss.item()
@@ -174,7 +174,9 @@ class ActorExpert(Agent):
             expert_features = features.detach() if self.net.shared else self.net.expert_state(obs)
             elites = self.empirical_distribution(obs, samples, expert_features)
         loss = -policy.log_prob(elites).mean()
-        self.step(self.actor_optimizer, loss)
+        # Each loss reaches only its own optimiser's weights: the other branch's inputs are computed
+        # without gradients.
+        descend(self.actor_optimizer, loss)
         return loss.item()
 
     def add_uniform_samples(self, samples: torch.Tensor) -> torch.Tensor:
@@ -192,14 +194,6 @@ class ActorExpert(Agent):
         if features is None:
             features = self.net.expert_state(obs)
         return top_by_value(self.net.q_from(obs, features, samples), samples, self.num_elites)
-
-    @staticmethod
-    def step(optimizer: torch.optim.Optimizer, loss: torch.Tensor) -> None:
-        # Each loss reaches only the weights of its own optimiser (the other branch's inputs are
-        # computed without gradients), so clearing that optimiser's gradients is enough.
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        optimizer.step()
 
 
 def top_by_value(values: torch.Tensor, samples: torch.Tensor, h: int) -> torch.Tensor:

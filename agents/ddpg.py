@@ -30,7 +30,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from agents.base import Agent, obs_tensor
-from agents.networks import LateFusionQ, StateLayer, adam, hidden_layer, output_layer, soft_update
+from agents.networks import LateFusionQ, StateLayer, adam, descend, hidden_layer, output_layer, soft_update
 from agents.params import AgentParams, param
 from agents.registry import register
 from agents.replay import Batch
@@ -108,18 +108,12 @@ class DDPG(Agent):
             next_q = self.target.critic(next_features, self.target.policy(next_features))
             target = batch.rewards + self.params.gamma * batch.not_done * next_q
         loss = F.mse_loss(self.net.q(batch.obs, batch.actions), target)
-        self.critic_optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        self.critic_optimizer.step()
-        return loss.item()
+        return descend(self.critic_optimizer, loss)
 
     def update_actor(self, obs: torch.Tensor) -> float:
         features = self.net.shared(obs)
         # Detached features in Q: the shared layer learns from the actor only through mu(s).
         loss = -self.net.critic(features.detach(), self.net.policy(features)).mean()
-        self.actor_optimizer.zero_grad(set_to_none=True)
         # The loss also reaches the critic's weights; their gradients are not wanted here, so
         # autograd computes only the actor's (the same numbers, less work).
-        loss.backward(inputs=self.actor_params)
-        self.actor_optimizer.step()
-        return loss.item()
+        return descend(self.actor_optimizer, loss, inputs=self.actor_params)

@@ -49,7 +49,7 @@ from agents.actor_critic import MixtureActor
 from agents.actor_expert import top_by_value
 from agents.base import Agent, obs_tensor
 from agents.mixture import GaussianMixture
-from agents.networks import StateActionQ, adam, soft_update
+from agents.networks import StateActionQ, adam, descend, soft_update
 from agents.params import AgentParams, param
 from agents.registry import register
 from agents.replay import Batch
@@ -114,8 +114,7 @@ class GreedyActorCritic(Agent):
             next_q = self.critic_target(batch.next_obs, next_action)
             target = batch.rewards + self.params.gamma * batch.not_done * next_q
         loss = F.mse_loss(self.critic(batch.obs, batch.actions), target)
-        self.step(self.critic_optimizer, loss)
-        return loss.item()
+        return descend(self.critic_optimizer, loss)
 
     @torch.no_grad()
     def top_actions(self, obs: torch.Tensor) -> torch.Tensor:
@@ -125,17 +124,9 @@ class GreedyActorCritic(Agent):
 
     def update_actor(self, obs: torch.Tensor, elites: torch.Tensor) -> float:
         loss = -self.actor(obs).log_prob(elites).mean()
-        self.step(self.actor_optimizer, loss)
-        return loss.item()
+        return descend(self.actor_optimizer, loss)
 
     def update_proposal(self, obs: torch.Tensor, elites: torch.Tensor) -> float:
         policy = self.proposal(obs)
         loss = -(policy.log_prob(elites).mean(1) + self.params.entropy_scale * gaussian_entropy(policy)).mean()
-        self.step(self.proposal_optimizer, loss)
-        return loss.item()
-
-    @staticmethod
-    def step(optimizer: torch.optim.Optimizer, loss: torch.Tensor) -> None:
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        optimizer.step()
+        return descend(self.proposal_optimizer, loss)

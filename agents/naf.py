@@ -29,7 +29,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from agents.base import Agent, obs_tensor
-from agents.networks import HIDDEN, StateLayer, adam, hidden_layer, output_layer, soft_update
+from agents.networks import HIDDEN, StateLayer, adam, descend, hidden_layer, output_layer, soft_update
 from agents.params import AgentParams, param
 from agents.registry import register
 from agents.replay import Batch
@@ -113,8 +113,6 @@ class NAF(Agent):
         with torch.no_grad():
             target = batch.rewards + self.params.gamma * batch.not_done * self.target.value(batch.next_obs)
         loss = F.mse_loss(self.net.q(batch.obs, batch.actions), target)
-        self.optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        self.optimizer.step()
+        descend(self.optimizer, loss)
         soft_update(self.target, self.net, self.params.tau)
         return loss.item()

@@ -209,3 +209,15 @@ FusedAdam.step.hooked = True
 def adam(params, lr: float) -> torch.optim.Adam:
     """Adam as every agent of the study uses it: the fused kernel, the fastest on CPU."""
     return FusedAdam(params, lr)
+
+
+def descend(optimizer: torch.optim.Optimizer, loss: torch.Tensor, inputs=None) -> float:
+    """One step of ``optimizer`` down ``loss``; returns the loss.
+
+    Only the optimiser's own gradients are cleared: every caller builds a loss that reaches no other
+    optimiser's weights, or names the weights it trains in ``inputs`` (then gradients flow through
+    other networks without accumulating in them)."""
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward(inputs=inputs)
+    optimizer.step()
+    return loss.item()

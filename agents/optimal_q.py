@@ -33,7 +33,7 @@ from gymnasium import spaces
 from torch.nn import functional as F
 
 from agents.base import Agent, IncompatibleEnvironment, obs_tensor
-from agents.networks import StateActionQ, adam, soft_update
+from agents.networks import StateActionQ, adam, descend, soft_update
 from agents.params import AgentParams, param
 from agents.registry import register
 from agents.replay import Batch
@@ -99,9 +99,7 @@ class OptimalQ(Agent):
             next_q = bootstrapped_values(batch, lambda s: self.grid_max(self.q_target, s)[0])
             target = batch.rewards + self.params.gamma * next_q
         loss = F.mse_loss(self.q(batch.obs, batch.actions), target)
-        self.optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        self.optimizer.step()
+        descend(self.optimizer, loss)
         soft_update(self.q_target, self.q, self.params.tau)
         return loss.item()
 

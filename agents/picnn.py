@@ -30,7 +30,7 @@ import torch
 from torch.nn import functional as F
 
 from agents.base import Agent, obs_tensor
-from agents.networks import adam, soft_update
+from agents.networks import adam, descend, soft_update
 from agents.params import AgentParams, param
 from agents.picnn_network import PICNN
 from agents.registry import register
@@ -72,9 +72,7 @@ class PICNNAgent(Agent):
                 batch, lambda s: self.q_target(s, self.q_target.argmax(s, self.params.bundle_iters)))
             target = batch.rewards + self.params.gamma * next_q
         loss = F.mse_loss(self.q(batch.obs, batch.actions), target)
-        self.optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        self.optimizer.step()
+        descend(self.optimizer, loss)
         self.q.project()
         soft_update(self.q_target, self.q, self.params.tau)
         return loss.item()

@@ -39,7 +39,7 @@ from torch.nn import functional as F
 from agents.actor_expert import top_by_value
 from agents.base import Agent, obs_tensor
 from agents.mixture import GaussianMixture
-from agents.networks import StateActionQ, adam, soft_update
+from agents.networks import StateActionQ, adam, descend, soft_update
 from agents.params import AgentParams, ParamError, param
 from agents.registry import register
 from agents.replay import Batch
@@ -160,8 +160,6 @@ class QTOpt(Agent):
             next_q = bootstrapped_values(batch, lambda s: self.q_target(s, self.greedy(s)))
             target = batch.rewards + self.params.gamma * next_q
         loss = F.mse_loss(self.q(batch.obs, batch.actions), target)
-        self.optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        self.optimizer.step()
+        descend(self.optimizer, loss)
         soft_update(self.q_target, self.q, self.params.tau)
         return loss.item()

@@ -32,7 +32,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from agents.base import Agent, obs_tensor
-from agents.networks import StateActionQ, StateLayer, adam, hidden_layer, mlp, output_layer, soft_update
+from agents.networks import StateActionQ, StateLayer, adam, descend, hidden_layer, mlp, output_layer, soft_update
 from agents.params import AgentParams, param
 from agents.registry import register
 from agents.replay import Batch
@@ -129,9 +129,7 @@ class SoftActorCritic(Agent):
         q_of_policy = self.q(batch.obs, action)
 
         policy_loss = (log_prob - q_of_policy).mean()
-        self.policy_optimizer.zero_grad(set_to_none=True)
-        policy_loss.backward(inputs=self.policy_params)  # not Q's gradients: the value step's own
-        self.policy_optimizer.step()
+        descend(self.policy_optimizer, policy_loss, inputs=self.policy_params)  # not Q's gradients: the value step's own
 
         # Both value targets come from the same sample, taken before the policy step.
         with torch.no_grad():
@@ -139,9 +137,7 @@ class SoftActorCritic(Agent):
             v_target = q_of_policy - log_prob
         q_loss = 0.5 * F.mse_loss(self.q(batch.obs, batch.actions), q_target)
         v_loss = 0.5 * F.mse_loss(self.v(batch.obs)[:, 0], v_target)
-        self.value_optimizer.zero_grad(set_to_none=True)
-        (q_loss + v_loss).backward()
-        self.value_optimizer.step()
+        descend(self.value_optimizer, q_loss + v_loss)
 
         soft_update(self.v_target, self.v, p.tau)
         return policy_loss.item() + q_loss.item() + v_loss.item()

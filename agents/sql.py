@@ -35,7 +35,7 @@ import torch
 from torch.nn import functional as F
 
 from agents.base import Agent, obs_tensor
-from agents.networks import adam, mlp, soft_update
+from agents.networks import adam, descend, mlp, soft_update
 from agents.params import AgentParams, ParamError, param
 from agents.registry import register
 from agents.replay import Batch
@@ -144,10 +144,7 @@ class SoftQLearning(Agent):
                 next_v = torch.zeros_like(batch.rewards)
             target = p.reward_scale * batch.rewards + p.gamma * batch.not_done * next_v
         loss = 0.5 * F.mse_loss(self.q_value(self.q_net, batch.obs, batch.actions), target)
-        self.q_optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        self.q_optimizer.step()
-        return loss.item()
+        return descend(self.q_optimizer, loss)
 
     def update_sampler(self, obs: torch.Tensor) -> float:
         particles = self.sample(obs, self.params.svgd_particles)
@@ -156,10 +153,7 @@ class SoftQLearning(Agent):
         direction = self.svgd_direction(obs, fixed, updated)
         # The sampler's gradient is -phi at each updated particle: descend -sum y_i . phi(y_i).
         loss = -(updated * direction).sum(-1).mean()
-        self.sampler_optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        self.sampler_optimizer.step()
-        return loss.item()
+        return descend(self.sampler_optimizer, loss)
 
     def svgd_direction(self, obs: torch.Tensor, fixed: torch.Tensor, updated: torch.Tensor) -> torch.Tensor:
         """Stein variational direction phi at the updated particles [B, Ky, D], from the fixed ones."""

@@ -43,6 +43,8 @@ columns stay empty.
 
 from __future__ import annotations
 
+from _standalone import REPO  # first: takes this folder off sys.path (see benchmarks/_standalone.py)
+
 import argparse
 import contextlib
 import json
@@ -54,11 +56,6 @@ import sys
 import time
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
-# Run as a script, this file's folder comes first on sys.path, and this file's name would then
-# hide the project's ``agents`` package: take the folder off.
-if sys.path and Path(sys.path[0] or ".").resolve() == Path(__file__).resolve().parent:
-    sys.path.pop(0)
 ENVS = ("Bimodal", "Pendulum", "HalfCheetah")
 QUICK_AGENTS = ("ae", "ae_plus", "ddpg", "sac")
 # The short protocol of each environment (see the module docstring).

@@ -9,15 +9,12 @@ interleaved call by call so that a busy machine slows them alike.
 
 from __future__ import annotations
 
-import argparse
-import copy
-import statistics
-import sys
-import time
-from pathlib import Path
+import _standalone  # noqa: F401  first: takes this folder off sys.path (see benchmarks/_standalone.py)
 
-if sys.path and Path(sys.path[0] or ".").resolve() == Path(__file__).resolve().parent:
-    sys.path.pop(0)  # this folder holds agents.py, which would hide the agents package
+import argparse  # noqa: E402
+import copy  # noqa: E402
+import statistics  # noqa: E402
+import time  # noqa: E402
 
 import gymnasium as gym
 import numpy as np

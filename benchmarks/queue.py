@@ -19,15 +19,10 @@ it); PostgreSQL is the server at ``--pg-url``, in a schema of its own that is dr
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
+from _standalone import REPO  # first: takes this folder off sys.path (see benchmarks/_standalone.py)
 
-REPO = Path(__file__).resolve().parents[1]
-# Run as a script, this file's folder comes first on sys.path, and this file's name would then hide
-# the standard library's ``queue`` (which multiprocessing imports): take the folder off first.
-if sys.path and Path(sys.path[0] or ".").resolve() == Path(__file__).resolve().parent:
-    sys.path.pop(0)
-
+import sys  # noqa: E402
+from pathlib import Path  # noqa: E402
 import argparse  # noqa: E402
 import datetime  # noqa: E402
 import multiprocessing  # noqa: E402

@@ -18,15 +18,9 @@ database size.
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
+import _standalone  # noqa: F401  first: takes this folder off sys.path (see benchmarks/_standalone.py)
 
-# Run as a script, this file's folder comes first on sys.path, where its siblings (queue.py, say)
-# would shadow the standard library for every import below: put the repository there instead.
-HERE = Path(__file__).resolve().parent
-REPO = HERE.parent
-sys.path[:] = [str(REPO)] + [p for p in sys.path if Path(p or ".").resolve() != HERE]
-
+from pathlib import Path  # noqa: E402
 import argparse  # noqa: E402
 import io  # noqa: E402
 import math  # noqa: E402

@@ -30,6 +30,8 @@ machine that others share, both numbers are upper bounds; the load average is pr
 
 from __future__ import annotations
 
+from _standalone import REPO  # first: takes this folder off sys.path (see benchmarks/_standalone.py)
+
 import argparse
 import collections
 import json
@@ -43,11 +45,6 @@ import tempfile
 import time
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
-# Run as a script, this file's folder comes first on sys.path, where other benchmark scripts'
-# names (agents.py, queue.py) would hide the project's package or the standard library's module.
-if sys.path and Path(sys.path[0] or ".").resolve() == Path(__file__).resolve().parent:
-    sys.path.pop(0)
 # The installed command line, as a user runs it (the console script beside this interpreter).
 AECTL = [str(Path(sys.executable).with_name("aectl"))] if Path(sys.executable).with_name("aectl").exists() \
     else [sys.executable, "-c", "import sys; from aectl.cli import main; sys.argv[0] = 'aectl'; main()"]
@@ -97,7 +94,7 @@ def toml_value(value) -> str:
 
 
 def write_sweep(path: Path, name: str, experiments: list[dict], runs: int) -> None:
-    lines = [f'name = "{name}"', f'description = "benchmarks/sweep.py"', f"runs = {runs}", ""]
+    lines = [f'name = "{name}"', 'description = "benchmarks/sweep.py"', f"runs = {runs}", ""]
     for e in experiments:
         lines += ["[[experiments]]", f"label = {toml_value(e['label'])}", f"agent = {toml_value(e['agent'])}",
                   f"env = {toml_value(e['env'])}"]

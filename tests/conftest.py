@@ -13,6 +13,12 @@ torch.set_num_threads(1)
 os.environ.setdefault("MPLBACKEND", "Agg")
 
 
+@pytest.fixture(autouse=True)
+def private_cost_cache(tmp_path_factory, monkeypatch):
+    """Cost estimates measured by tests stay out of the user's cache (subprocesses inherit this)."""
+    monkeypatch.setenv("AECTL_CACHE_DIR", str(tmp_path_factory.getbasetemp() / "aectl-cache"))
+
+
 @pytest.fixture
 def sqlite_url(tmp_path):
     return f"sqlite:///{tmp_path / 'aectl.db'}"

@@ -11,7 +11,7 @@ from agents.actor_expert import ActorExpert, top_by_value
 from agents.actor_expert_plus import ActorExpertPlus
 from agents.ascent import ascend_q
 from agents.mixture import GaussianMixture, MixturePolicyHead
-from agents.networks import LateFusionQ, StateActionQ, hidden_layer, output_layer, soft_update
+from agents.networks import StateActionQ, descend, hidden_layer, output_layer, soft_update
 from agents.noise import OUNoise
 from agents.params import ParamError, parse_params
 from agents.registry import UnknownAgent, get_agent
@@ -157,7 +157,7 @@ def test_ccem_actor_step_raises_likelihood_of_elites():
     elites = torch.full((32, 6, 1), 1.0)
     before = agent.net.policy(obs).log_prob(elites).mean().item()
     loss = -agent.net.policy(obs).log_prob(elites).mean()
-    agent.step(agent.actor_optimizer, loss)
+    descend(agent.actor_optimizer, loss)
     assert agent.net.policy(obs).log_prob(elites).mean().item() > before
 
 

@@ -45,8 +45,10 @@ class SyntheticDB:
         self.diverged: set[tuple[str, int]] = set()
         self.params: dict[str, dict] = {}
 
-    def sweep(self, name: str, labels: list[str], source: str = "test", scale: dict | None = None) -> int:
-        spec = json.dumps({"name": name, "experiments": [{"label": label} for label in labels]})
+    def sweep(self, name: str, labels: list[str], source: str = "test", scale: dict | None = None,
+              include: list[str] | None = None) -> int:
+        spec = json.dumps({"name": name, "experiments": [{"label": label} for label in labels],
+                           **({"include": include} if include else {})})
         return self._add(Sweep(name=name, description="", source=source, spec=spec,
                                scale=json.dumps(scale or {}), created_at=time.time())).id
 
@@ -439,7 +441,7 @@ def test_cli_user_errors_are_one_line(cli, study_db, tmp_path):
     db = f"sqlite:///{path}"
     cases = [
         (["best-params", "--db", db, "--sweep", "nope"], "no sweep named 'nope'"),
-        (["best-params", "--db", f"sqlite:///{tmp_path / 'missing.db'}"], "no database file"),
+        (["best-params", "--db", f"sqlite:///{tmp_path / 'missing.db'}"], "no aectl database at"),
         (["best-params", "--db", db, "--format", "xml"], "unknown format 'xml'"),
         (["report", "sensitivity", "--db", db, "--out", str(tmp_path / "s.jpg")], "must end in .png, .pdf, .svg"),
         (["report", "sensitivity", "--db", db, "--sweep", "toy", "--param", "tau",
@@ -726,7 +728,7 @@ def test_compare_marks_agreement(tmp_path):
 
 
 # -- the study's figures from the catalogue -------------------------------------------------------
-from aectl.reports.catalogue import draw_figure, figures as figure_catalogue
+from aectl.reports.catalogue import draw_figure, find_variants, figures as figure_catalogue
 
 EVAL_ACTION_LABELS = ["Actor-Critic (sample action)", "Actor-Critic (mean action)",
                       "Soft Actor-Critic (sample action)", "Soft Actor-Critic (mean action)"]
@@ -749,9 +751,10 @@ def test_catalogue_names_every_figure_of_the_study():
     assert catalogue["6.4"].params == ("value_lr",) and catalogue["9.3"].series[-1].style == "dotted"
 
 
-def _eval_action_db(path, labels, short: bool = False, runs: int = 3):
+def _eval_action_db(path, labels, short: bool = False, runs: int = 3, name: str = "eval-small",
+                    source: str = "bimodal-eval-action", include: list[str] | None = None):
     db = SyntheticDB(f"sqlite:///{path}")
-    sweep = db.sweep("eval-small", labels, source="bimodal-eval-action", scale={"runs": runs, "train_steps": 35})
+    sweep = db.sweep(name, labels, source=source, scale={"runs": runs, "train_steps": 35}, include=include)
     configs = {}
     for i, label in enumerate(labels):
         agent = "ac" if label.startswith("Actor") else "sac"
@@ -820,6 +823,29 @@ def test_figure_draws_the_expected_series_from_a_complete_study(tmp_path, cli):
                  "--out", str(tmp_path / "f.svg"), "--format", "csv")
     assert result.exit_code == 0, result.output
     assert (tmp_path / "f.svg").read_text().lstrip().startswith("<?xml")
+
+
+def test_a_sweep_that_includes_the_preset_serves_the_figure_after_one_made_from_it(tmp_path):
+    path = tmp_path / "chapter.db"
+    _eval_action_db(path, EVAL_ACTION_LABELS, name="chapter-small", source="bimodal-chapter",
+                    include=["bimodal-qlearning", "bimodal-eval-action"])
+    engine = open_database(f"sqlite:///{path}")
+    try:
+        found = find_variants(engine, figure_catalogue()["9.2"])
+        assert found.missing == [] and {sweep for sweep, _, _ in found.variants.values()} == {"chapter-small"}
+        # a sweep made from bimodal-eval-action itself is the better answer for its own labels
+        db = SyntheticDB(f"sqlite:///{path}")
+        direct = db.sweep("eval-direct", EVAL_ACTION_LABELS[:1], source="bimodal-eval-action")
+        db.member(direct, db.config("ac", "Bimodal", {"actor_lr": 1e-3}), EVAL_ACTION_LABELS[0])
+        db.engine.dispose()
+        found = find_variants(engine, figure_catalogue()["9.2"])
+        assert found.variants[("Bimodal", 0)][0] == "eval-direct"
+        assert {found.variants[("Bimodal", i)][0] for i in (1, 2, 3)} == {"chapter-small"}
+        # a sweep that includes other presets only does not answer for this figure
+        assert "not in any sweep made from bimodal-expert-lr" in " ".join(
+            find_variants(engine, figure_catalogue()["6.4"]).missing)
+    finally:
+        engine.dispose()
 
 
 def test_sensitivity_figure_from_the_catalogue(tmp_path):

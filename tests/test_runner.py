@@ -2,7 +2,6 @@
 
 import math
 
-import numpy as np
 import pytest
 
 from aectl.config import ConfigError, RunConfig, protocol_for

@@ -116,6 +116,30 @@ def test_scale_overrides_make_new_configs(tmp_path):
     assert (scaled.name, scaled.scale) == ("quick", {"runs": 3, "train_steps": 40})
 
 
+def test_grid_stride_keeps_every_kth_value_of_each_swept_list():
+    full = sweeps.plan_sweep(sweeps.load_sweep("bimodal-ae"))
+    coarse = sweeps.plan_sweep(sweeps.load_sweep("bimodal-ae"), grid_stride=2, runs=2)
+    lrs = {(c.params["actor_lr"], c.params["expert_lr"]) for c in coarse.configs.values()}
+    assert lrs == {(a, e) for a in (1e-5, 1e-4, 1e-3, 1e-2) for e in (1e-3, 1e-2, 1e-1, 1.0)}
+    assert set(coarse.configs) < set(full.configs)                   # the same configs, fewer of them
+    assert {c.params["num_samples"] for c in coarse.configs.values()} == {30}   # scalars untouched
+    assert coarse.scale == {"grid_stride": 2, "runs": 2} and len(coarse.job_keys()) == 16 * 2
+    assert sweeps.coarsen({"a": [1, 2, 3, 4, 5], "b": 7, "c": [1]}, 3) == {"a": [1, 4], "b": 7, "c": [1]}
+    # A stride of 1 is the grid as defined: same configs, and not a different scale.
+    same = sweeps.plan_sweep(sweeps.load_sweep("bimodal-ae"), grid_stride=1)
+    assert set(same.configs) == set(full.configs) and same.scale == {}
+    with pytest.raises(SweepError, match="--grid-stride: must be a positive integer"):
+        sweeps.plan_sweep(sweeps.load_sweep("bimodal-ae"), grid_stride=0)
+
+
+def test_a_chapter_preset_includes_its_chapters_presets():
+    chapter = sweeps.plan_sweep(sweeps.load_sweep("bimodal-chapter"))
+    parts = [sweeps.plan_sweep(sweeps.load_sweep(name)) for name in chapter.spec.document["include"]]
+    assert set(chapter.configs) == set().union(*(part.configs for part in parts))
+    assert {c.env for c in chapter.configs.values()} == {"Bimodal"}
+    assert len(chapter.job_keys()) == 35_700
+
+
 # -- identity ------------------------------------------------------------------------------------
 def test_config_ids_are_stable_across_processes_and_spellings(tmp_path):
     path = small(tmp_path)

@@ -50,10 +50,13 @@ def _report_errors():
             raise UserError(str(error)) from None
 
 
-def _interval(ci: str, resamples: int, seed: int):
+def _checked_options(fmt: str, out: str, ci: str, resamples: int, seed: int):
+    """(figure path, interval) of a report that draws: every option checked before the database is read."""
+    from aectl.reports import figures, tables
     from aectl.reports.uncertainty import parse_interval
 
-    return parse_interval(ci, resamples, seed)
+    tables.check_format(fmt, tables.TABLE_FORMATS)
+    return figures.check_output(out), parse_interval(ci, resamples, seed)
 
 
 @contextmanager
@@ -116,9 +119,7 @@ def sensitivity_command(
         from aectl.reports import figures, tables
         from aectl.reports.selection import REDUCERS, sensitivity
 
-        tables.check_format(fmt, tables.TABLE_FORMATS)
-        figures.check_output(out)
-        interval = _interval(ci, resamples, seed)
+        path, interval = _checked_options(fmt, out, ci, resamples, seed)
         if reduce not in REDUCERS:
             raise UserError(f"unknown reducer {reduce!r}; choose one of {', '.join(REDUCERS)}")
         with _database(db) as engine:
@@ -128,7 +129,7 @@ def sensitivity_command(
         drawn = set(map(tuple, sens[["sweep", "env", "label"]].to_numpy()))
         chosen = [v for v in chosen if v.key in drawn]
         tables.render(tables.sensitivity_tables(sens, chosen, interval, reduce), fmt, sys.stdout)
-        path = figures.save_figure(figures.sensitivity_figure(sens, chosen), out)
+        figures.save_figure(figures.sensitivity_figure(sens, chosen), path)
         print(f"wrote {path}", file=sys.stderr)
 
 
@@ -161,11 +162,9 @@ def curves_command(
         from aectl.reports.data import load_curves
         from aectl.reports.selection import best_settings
 
-        tables.check_format(fmt, tables.TABLE_FORMATS)
-        figures.check_output(out)
+        path, interval = _checked_options(fmt, out, ci, resamples, seed)
         if smooth is not None and smooth < 1:
             raise UserError(f"--smooth must be a window of at least 1 evaluation, got {smooth}")
-        interval = _interval(ci, resamples, seed)
         with _database(db) as engine:
             study, chosen, scores, warnings = _load(engine, sweep, env, label)
             best = best_settings(scores).set_index(["sweep", "env", "label"])
@@ -189,7 +188,7 @@ def curves_command(
             curves.append((variant, curve))
         per_run = {e: runs if runs is not None else default_per_run_lines(e) for e in {v.env for v in chosen}}
         tables.render([tables.curves_table(study, drawn)], fmt, sys.stdout)
-        path = figures.save_figure(figures.curves_figure(curves, per_run), out)
+        figures.save_figure(figures.curves_figure(curves, per_run), path)
         print(f"wrote {path}", file=sys.stderr)
 
 
@@ -279,9 +278,7 @@ def figure_command(
                                                for r in rows], text_columns=5)], "table" if fmt == "table" else fmt,
                           sys.stdout)
             return
-        tables.check_format(fmt, tables.TABLE_FORMATS)
-        path = figures.check_output(out or f"figure-{figure_id}.png")
-        interval = _interval(ci, resamples, seed)
+        path, interval = _checked_options(fmt, out or f"figure-{figure_id}.png", ci, resamples, seed)
         with _database(db) as engine:
             drawn = draw_figure(engine, figure_id, sweeps=tuple(sweep or ()), allow_partial=allow_partial,
                                 interval=interval, reduce=reduce)

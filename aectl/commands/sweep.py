@@ -21,27 +21,41 @@ def create(
                                           help="a preset name (see `aectl sweep list --presets`) or a sweep .toml file")],
     runs: Annotated[Optional[int], typer.Option("--runs", help="runs (seeds 0..N-1) for every experiment")] = None,
     train_steps: Annotated[Optional[int], typer.Option("--train-steps", help="training steps of every run (new configs)")] = None,
+    grid_stride: Annotated[Optional[int], typer.Option(
+        "--grid-stride", metavar="K", help="keep every K-th value of each swept list (2: the powers of ten of a 1-5 grid)")] = None,
     name: Annotated[Optional[str], typer.Option("--name", help="sweep name in the database (default: the file's name)")] = None,
-    dry_run: Annotated[bool, typer.Option("--dry-run", help="show what would be created; write nothing")] = False,
+    dry_run: Annotated[bool, typer.Option("--dry-run", help="show what would be created and what it would cost; write nothing")] = False,
+    estimate: EstimateOption = True,
+    procs: ProcsOption = 2,
     db: DbOption = None,
 ) -> None:
     """Expand a sweep into configurations and queue one job per (configuration, seed).
 
     Creating the same sweep again adds nothing; more grid values or runs add only the new jobs.
+    --runs, --train-steps and --grid-stride make a reduced scale, recorded with the sweep and
+    printed on every report made from it.
 
-    Example: aectl sweep create bimodal-ae --runs 2 --train-steps 100 --name bimodal-ae-smoke
+    Example: aectl sweep create bimodal-ae --runs 2 --train-steps 100 --grid-stride 2 --name bimodal-ae-smoke
     """
     from aectl import sweeps
     from aectl.console import display_url, print_table
+    from aectl.costs import hours_text
     from aectl.db import DatabaseError, make_engine, resolve_url
 
     with user_errors():
-        plan = sweeps.plan_sweep(sweeps.load_sweep(source), runs=runs, train_steps=train_steps, name=name)
+        plan = sweeps.plan_sweep(sweeps.load_sweep(source), runs=runs, train_steps=train_steps,
+                                 grid_stride=grid_stride, name=name)
         groups = plan.groups()
         if dry_run:
-            print_table(["label", "agent", "env", "configs", "runs", "jobs"],
-                        [[g["label"], g["agent"], g["env"], g["configs"], g["runs"], g["jobs"]] for g in groups],
+            cost = _estimator()(plan) if estimate else None
+            print_table(["label", "agent", "env", "configs", "runs", "jobs", *(["core time"] if cost else [])],
+                        [[g["label"], g["agent"], g["env"], g["configs"], g["runs"], g["jobs"],
+                          *([hours_text(cost.by_group[(g["label"], g["agent"], g["env"])])] if cost else [])]
+                         for g in groups],
                         title=f"sweep {plan.name} (dry run, nothing written)")
+            if cost:
+                print(f"estimated on this machine: {hours_text(cost.core_seconds)} of one core, "
+                      f"{hours_text(cost.wall_seconds(procs))} with --procs {procs} on free cores")
             try:
                 summary = sweeps.preview_sweep(_reader(db), plan)
                 print(f"would add {summary.new_jobs} of {summary.jobs} jobs and {summary.new_configs} of "
@@ -62,26 +76,63 @@ def _reader(db):
     return open_queue(db, read_only=True)
 
 
+ProcsOption = Annotated[int, typer.Option("--procs", min=1, help="worker processes the wall-time estimate assumes")]
+EstimateOption = Annotated[bool, typer.Option("--estimate/--no-estimate",
+                                              help="estimate the cost from short runs timed on this machine")]
+
+
+def _estimator():
+    """Estimates from measurements cached for this machine; measuring the missing kinds says so once."""
+    import sys
+
+    from aectl import costs
+
+    cache = costs.CostCache()
+    told = []
+
+    def estimate(plan):
+        missing = cache.missing(plan.configs.values())
+        if missing and not told:
+            print(f"timing short runs of the kinds of run not yet measured on this machine (cached in "
+                  f"{cache.path}) ...", file=sys.stderr)
+            told.append(True)
+        try:
+            return costs.estimate(plan, cache)
+        finally:
+            cache.save()
+    return estimate
+
+
 @sweep_app.command("list")
 def list_(
     presets: Annotated[bool, typer.Option("--presets", help="list the built-in presets instead")] = False,
+    estimate: EstimateOption = True,
+    procs: ProcsOption = 2,
     db: DbOption = None,
 ) -> None:
-    """List the sweeps in the database (or, with --presets, the presets that come with aectl).
+    """List the sweeps in the database (or, with --presets, the presets that come with aectl, with
+    their size and estimated cost on this machine).
 
-    Example: aectl sweep list --presets
+    Example: aectl sweep list --presets --procs 2
     """
     from aectl import sweeps
     from aectl.console import print_table
+    from aectl.costs import hours_text
 
     with user_errors():
         if presets:
+            estimator = _estimator() if estimate else None
             rows = []
             for preset in sweeps.preset_names():
                 plan = sweeps.plan_sweep(sweeps.load_sweep(preset))
+                cost = []
+                if estimator is not None:
+                    found = estimator(plan)
+                    cost = [hours_text(found.core_seconds), hours_text(found.wall_seconds(procs))]
                 rows.append([preset, len(plan.spec.experiments), len(plan.configs), len(plan.job_keys()),
-                             plan.spec.description])
-            print_table(["preset", "experiments", "configs", "jobs", "description"], rows)
+                             *cost, plan.spec.description])
+            cost_headers = [] if estimator is None else ["core time", f"wall time ({procs} procs)"]
+            print_table(["preset", "experiments", "configs", "jobs", *cost_headers, "description"], rows)
             return
         rows = [[s["name"], s["configs"], s["jobs"], s["pending"], s["running"], s["done"], s["failed"],
                  s["diverged"], s["description"]] for s in sweeps.list_sweeps(_reader(db))]

@@ -6,7 +6,8 @@
 
 A series is looked for in the sweeps made from its presets (the sweep's recorded source, so a sweep
 created under another ``--name`` or at a reduced scale is found), in a sweep named like one of its
-presets, or in a sweep made from the whole-study preset ``thesis``. ``--sweep`` restricts the search
+presets, or, failing those, in a sweep whose preset includes one of them (``thesis``, the whole
+study, or ``bimodal-chapter``). ``--sweep`` restricts the search
 to the sweeps named. When several sweeps are equally good candidates the figure refuses to guess.
 
 A figure is complete when every series has a variant in every panel and every setting of those
@@ -18,6 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import json
 import tomllib
 from pathlib import Path
 from typing import Any
@@ -33,7 +35,6 @@ from aectl.reports.uncertainty import Interval
 CATALOGUE_FILE = Path(__file__).resolve().parent.parent / "data" / "figures.toml"
 KINDS = ("curves", "sensitivity")
 STYLES = {"solid": "-", "dotted": ":", "dashed": "--"}
-WHOLE_STUDY_PRESET = "thesis"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -110,18 +111,20 @@ class Found:
 
 def find_variants(engine: Engine, figure: FigureSpec, sweeps: tuple[str, ...] = ()) -> Found:
     with engine.connect() as conn:
-        sweep_rows = conn.execute(select(Sweep.name, Sweep.source, Sweep.scale)).all()
+        sweep_rows = conn.execute(select(Sweep.name, Sweep.source, Sweep.scale, Sweep.spec)).all()
         held = conn.execute(select(Sweep.name, Config.env, SweepMember.label).distinct()
                             .select_from(SweepMember).join(Sweep, Sweep.id == SweepMember.sweep_id)
                             .join(Config, Config.id == SweepMember.config_id)
                             .where(SweepMember.label.in_([l for s in figure.series for l in s.labels]),
                                    Config.env.in_(list(figure.envs)))).all()
-    known = {name for name, _, _ in sweep_rows}
+    known = {name for name, *_ in sweep_rows}
     unknown = [name for name in sweeps if name not in known]
     if unknown:
         raise ReportError(f"no sweep named {', '.join(map(repr, unknown))}; known: {', '.join(sorted(known)) or 'none'}")
-    source = {name: src or "" for name, src, _ in sweep_rows}
-    scales = {name: _scale(scale) for name, _, scale in sweep_rows}
+    # A sweep answers for a preset it was made from or is named like, and, after those, for the
+    # presets it includes (a sweep made from `thesis` answers for every preset of the study).
+    origins = {name: ({src or "", name}, set(_included(spec))) for name, src, _, spec in sweep_rows}
+    scales = {name: _json_object(scale) for name, _, scale, _ in sweep_rows}
     holders: dict[tuple[str, str], list[str]] = {}
     for name, env, label in held:
         holders.setdefault((env, label), []).append(name)
@@ -129,7 +132,7 @@ def find_variants(engine: Engine, figure: FigureSpec, sweeps: tuple[str, ...] = 
     variants, missing = {}, []
     for env in figure.envs:
         for index, series in enumerate(figure.series):
-            choice, problem = _choose(series, env, holders, source, sweeps)
+            choice, problem = _choose(series, env, holders, origins, sweeps)
             if choice is not None:
                 variants[(env, index)] = choice
             else:
@@ -137,7 +140,7 @@ def find_variants(engine: Engine, figure: FigureSpec, sweeps: tuple[str, ...] = 
     return Found(variants, missing, scales)
 
 
-def _choose(series: Series, env: str, holders, source, restrict) -> tuple[tuple | None, str]:
+def _choose(series: Series, env: str, holders, origins, restrict) -> tuple[tuple | None, str]:
     """The best candidate sweep for a series in one panel, or (None, why not)."""
     ranked = []
     for alternative, label in enumerate(series.labels):
@@ -145,7 +148,7 @@ def _choose(series: Series, env: str, holders, source, restrict) -> tuple[tuple 
             if restrict:
                 rank = 0 if sweep in restrict else None
             else:
-                rank = _preset_rank(series.presets, sweep, source.get(sweep, ""))
+                rank = _preset_rank(series.presets, *origins.get(sweep, (set(), set())))
             if rank is not None:
                 ranked.append(((rank, alternative), sweep, label))
     if not ranked:
@@ -161,18 +164,20 @@ def _choose(series: Series, env: str, holders, source, restrict) -> tuple[tuple 
     return (sweep, env, label), ""
 
 
-def _preset_rank(presets: tuple[str, ...], sweep: str, source: str) -> int | None:
-    for i, preset in enumerate(presets):
-        if source == preset or sweep == preset:
-            return i
-    if source == WHOLE_STUDY_PRESET or sweep == WHOLE_STUDY_PRESET:
-        return len(presets)
-    return None
+def _preset_rank(presets: tuple[str, ...], made_from: set[str], includes: set[str]) -> int | None:
+    """How well a sweep answers for a series' presets (lower is better), None when it does not."""
+    ranks = [i for i, preset in enumerate(presets) if preset in made_from] + \
+            [len(presets) + i for i, preset in enumerate(presets) if preset in includes]
+    return min(ranks, default=None)
 
 
-def _scale(text: str | None) -> dict:
-    import json
+def _included(spec_text: str | None) -> list[str]:
+    """The presets or files a stored sweep definition names in its ``include`` list."""
+    include = _json_object(spec_text).get("include", [])
+    return [name for name in include if isinstance(name, str)] if isinstance(include, list) else []
 
+
+def _json_object(text: str | None) -> dict:
     try:
         value = json.loads(text or "{}")
     except ValueError:

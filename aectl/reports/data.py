@@ -14,15 +14,14 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 from typing import Any, Iterable
 
 import pandas as pd
 from sqlalchemy import and_, select
 from sqlalchemy.engine import Engine
 
-from aectl.db import (Config, DatabaseError, Evaluation, Job, Result, Sweep, SweepMember, check_schema,
-                      make_engine, resolve_url)
+from aectl.db import Config, DatabaseError, Evaluation, Job, Result, Sweep, SweepMember
+from aectl.queue import open_queue
 
 VARIANT_KEYS = ["sweep", "env", "label"]
 SETTING_KEYS = VARIANT_KEYS + ["config_id"]
@@ -81,16 +80,8 @@ def describe_scale(scale: dict) -> str:
 
 
 def open_database(url: str | None) -> Engine:
-    """A read-only engine on an existing aectl database, or a ReportError/DatabaseError saying why not."""
-    url = resolve_url(url)
-    if url.startswith("sqlite"):
-        path = url.split(":///", 1)[-1]
-        if path and path != ":memory:" and not path.startswith("file:") and not os.path.exists(path):
-            raise ReportError(f"no database file {path!r}; create one with `aectl sweep create` "
-                              "or point --db / AECTL_DB at yours")
-    engine = make_engine(url, read_only=True)
-    check_schema(engine)
-    return engine
+    """A read-only engine on an existing aectl database, or a DatabaseError saying why not."""
+    return open_queue(url, read_only=True)
 
 
 def load_study(engine: Engine, selection: Selection = Selection()) -> Study:

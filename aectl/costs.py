@@ -1,0 +1,210 @@
+"""What a sweep will cost on this machine, from short runs measured here.
+
+    estimate(plan)       core-seconds of every job of a plan, by (label, agent, env) and in all
+    CostCache            measured costs, kept in a JSON file so that a machine measures each kind once
+
+A run's cost is modelled as ``train_steps x step + evaluations x evaluation``: ``step`` is one
+training step with its update (the agent acting, the environment stepping, one minibatch update),
+``evaluation`` one evaluation of ``eval_episodes`` greedy episodes, both timed on this machine in a
+short run of the configuration itself, with one torch thread as a worker uses. Evaluations that
+step gymnasium environments one by one (MuJoCo) are modelled from a few greedy actions and
+environment steps as episodes that all run to the time limit, because timing a whole one (10,000
+greedy actions) would take seconds per kind of run. Configurations that
+differ only in numbers that do not change the arithmetic (learning rates, discount, scales) are one
+kind and measured once. Runs that diverge end early, so the estimate is an upper bound.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+from typing import Callable
+
+from aectl import __version__
+from aectl.config import RunConfig
+
+# Parameters that change values, never the amount of arithmetic of a step.
+COST_FREE_PARAMS = ("gamma", "tau", "rho", "eval_action", "exploration")
+COST_FREE_SUFFIXES = ("_lr", "_scale")
+
+WARM_UP_UPDATES = 5          # updates before timing: first calls allocate and warm caches
+TIMED_SECONDS = 0.1          # timing stops after this long ...
+TIMED_STEPS = (5, 200)       # ... but never before the first number, nor after the second
+
+
+@dataclasses.dataclass(frozen=True)
+class RunCost:
+    step_s: float            # one training step with its update
+    evaluation_s: float      # one evaluation (all its episodes)
+
+    def run_seconds(self, protocol: dict) -> float:
+        evaluations = protocol["train_steps"] // protocol["eval_every"] + 1   # step 0 included
+        return protocol["train_steps"] * self.step_s + evaluations * self.evaluation_s
+
+
+def cost_kind(config: RunConfig) -> str:
+    """The configuration with what does not change its cost left out, as canonical JSON."""
+    params = {name: value for name, value in config.params.items()
+              if name not in COST_FREE_PARAMS and not name.endswith(COST_FREE_SUFFIXES)}
+    protocol = {name: config.protocol[name] for name in ("batch_size", "eval_episodes")}
+    return json.dumps([config.agent, config.env_id, config.env_kwargs, params, protocol],
+                      sort_keys=True, separators=(",", ":"))
+
+
+def measure(config: RunConfig) -> RunCost:
+    """Time training steps and one evaluation of a short run of ``config`` (seed 0)."""
+    import torch
+
+    from aectl.runner import Diverged, Run
+
+    batch = config.protocol["batch_size"]
+    # Evaluations only where this function asks for one; a buffer no larger than the probe needs.
+    probe = dataclasses.replace(config, protocol={
+        **config.protocol, "train_steps": batch + WARM_UP_UPDATES + TIMED_STEPS[1] + 1, "eval_every": 10**9})
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    run = Run(probe, seed=0)
+    try:
+        run.begin(evaluate=False)
+        for _ in range(batch + WARM_UP_UPDATES):
+            run.step()
+        steps, started = 0, time.perf_counter()
+        while steps < TIMED_STEPS[1] and (steps < TIMED_STEPS[0] or time.perf_counter() - started < TIMED_SECONDS):
+            run.step()
+            steps += 1
+        step_s = (time.perf_counter() - started) / steps
+        evaluation_s = _evaluation_seconds(run)
+    except (Diverged, RuntimeError, ValueError):
+        # A setting that diverges within a few steps (non-finite numbers can also make an operation
+        # fail, as in the runner) ends early: charge what it took per step so far.
+        if run.agent.parameters_finite() and not isinstance(sys.exc_info()[1], Diverged):
+            raise
+        step_s, evaluation_s = run.wall_time() / max(run.t, 1), 0.0
+    finally:
+        run.close()
+        torch.set_num_threads(threads)
+    return RunCost(step_s, evaluation_s)
+
+
+def _evaluation_seconds(run) -> float:
+    """One evaluation of the run's agent: timed whole where episodes run batched (Bimodal, Pendulum:
+    milliseconds), else modelled from a few steps, as every episode running to the time limit."""
+    import numpy as np
+    import torch
+
+    from aectl.runner import GymEpisodes
+
+    episodes = run.evaluate.episodes
+    if not isinstance(episodes, GymEpisodes):
+        started = time.perf_counter()
+        run.evaluate(run.agent)
+        return time.perf_counter() - started
+    envs = episodes.envs
+    length = envs[0].spec.max_episode_steps if envs[0].spec and envs[0].spec.max_episode_steps else 1000
+    obs = torch.from_numpy(np.stack([env.reset(seed=i)[0] for i, env in enumerate(envs)]).astype(np.float32))
+    calls, started = 0, time.perf_counter()
+    while calls < TIMED_STEPS[0] or (calls < TIMED_STEPS[1] and time.perf_counter() - started < TIMED_SECONDS / 2):
+        actions = run.agent.greedy(obs).numpy()
+        calls += 1
+    greedy_s = (time.perf_counter() - started) / calls
+    env, steps, started = envs[0], 0, time.perf_counter()
+    while steps < TIMED_STEPS[0] or (steps < TIMED_STEPS[1] and time.perf_counter() - started < TIMED_SECONDS / 2):
+        _, _, terminated, truncated, _ = env.step(actions[0])
+        if terminated or truncated:
+            env.reset()
+        steps += 1
+    env_step_s = (time.perf_counter() - started) / steps
+    return length * (greedy_s + len(envs) * env_step_s)
+
+
+def default_cache_path() -> Path:
+    root = os.environ.get("AECTL_CACHE_DIR") or Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "aectl"
+    return Path(root) / "run-costs.json"
+
+
+def machine_key() -> str:
+    """What a measurement is valid for: this host, its processor, and this version of aectl and torch."""
+    import torch
+
+    return f"{platform.node()}|{platform.machine()}|{platform.processor()}|{os.cpu_count()}|aectl {__version__}|torch {torch.__version__}"
+
+
+class CostCache:
+    """Measured costs by kind, for this machine; a file that cannot be read is measured afresh."""
+
+    def __init__(self, path: Path | None = None):
+        self.path = path or default_cache_path()
+        self.machine = machine_key()
+        try:
+            stored = json.loads(self.path.read_text())
+            self.costs = {kind: RunCost(**cost) for kind, cost in stored.get(self.machine, {}).items()}
+        except (OSError, ValueError, TypeError, AttributeError):
+            self.costs = {}
+        self.changed = False
+
+    def get(self, config: RunConfig) -> RunCost:
+        kind = cost_kind(config)
+        if kind not in self.costs:
+            self.costs[kind] = measure(config)
+            self.changed = True
+        return self.costs[kind]
+
+    def missing(self, configs) -> int:
+        return len({cost_kind(c) for c in configs} - set(self.costs))
+
+    def save(self) -> None:
+        """Write the measurements back (best effort: an unwritable cache only means measuring again)."""
+        if not self.changed:
+            return
+        try:
+            stored = json.loads(self.path.read_text()) if self.path.exists() else {}
+        except (OSError, ValueError):
+            stored = {}
+        stored = stored if isinstance(stored, dict) else {}
+        stored[self.machine] = {kind: dataclasses.asdict(cost) for kind, cost in sorted(self.costs.items())}
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            temporary = self.path.with_suffix(".tmp")
+            temporary.write_text(json.dumps(stored, indent=1, sort_keys=True))
+            temporary.replace(self.path)
+        except OSError:
+            pass
+        self.changed = False
+
+
+@dataclasses.dataclass(frozen=True)
+class Estimate:
+    core_seconds: float
+    by_group: dict[tuple[str, str, str], float]     # (label, agent, env) -> core-seconds
+
+    def wall_seconds(self, procs: int) -> float:
+        """Wall time with ``procs`` workers on as many free cores (a sweep's jobs are independent)."""
+        return self.core_seconds / max(procs, 1)
+
+
+def estimate(plan, cache: CostCache, on_measure: Callable[[RunConfig], None] | None = None) -> Estimate:
+    """Core-seconds of every job of ``plan`` (a sweeps.SweepPlan), measuring the kinds not yet cached."""
+    by_group: dict[tuple[str, str, str], float] = {}
+    for member in plan.members:
+        if on_measure is not None and cost_kind(member.config) not in cache.costs:
+            on_measure(member.config)
+        seconds = member.runs * cache.get(member.config).run_seconds(member.config.protocol)
+        key = (member.label, member.config.agent, member.config.env)
+        by_group[key] = by_group.get(key, 0.0) + seconds
+    return Estimate(sum(by_group.values()), by_group)
+
+
+def hours_text(seconds: float) -> str:
+    """A duration as a person reads it: 40 s, 12 min, 3.4 h, 2.1 days."""
+    if seconds < 90:
+        return f"{seconds:.0f} s"
+    if seconds < 90 * 60:
+        return f"{seconds / 60:.0f} min"
+    if seconds < 48 * 3600:
+        return f"{seconds / 3600:.1f} h"
+    return f"{seconds / 86400:.1f} days"
