@@ -9,9 +9,10 @@ training step with its update (the agent acting, the environment stepping, one m
 short run of the configuration itself, with one torch thread as a worker uses. Evaluations that
 step gymnasium environments one by one (MuJoCo) are modelled from a few greedy actions and
 environment steps as episodes that all run to the time limit, because timing a whole one (10,000
-greedy actions) would take seconds per kind of run. Configurations that
-differ only in numbers that do not change the arithmetic (learning rates, discount, scales) are one
-kind and measured once. Runs that diverge end early, so the estimate is an upper bound.
+greedy actions) would take seconds per kind of run. Configurations that differ only in numbers
+that do not change the arithmetic (learning rates, discount, scales) are one kind and measured
+once. Runs that diverge, and episodes that end before the time limit, end early, so the estimate
+is an upper bound.
 """
 
 from __future__ import annotations
@@ -23,7 +24,6 @@ import platform
 import sys
 import time
 from pathlib import Path
-from typing import Callable
 
 from aectl import __version__
 from aectl.config import RunConfig
@@ -187,12 +187,10 @@ class Estimate:
         return self.core_seconds / max(procs, 1)
 
 
-def estimate(plan, cache: CostCache, on_measure: Callable[[RunConfig], None] | None = None) -> Estimate:
+def estimate(plan, cache: CostCache) -> Estimate:
     """Core-seconds of every job of ``plan`` (a sweeps.SweepPlan), measuring the kinds not yet cached."""
     by_group: dict[tuple[str, str, str], float] = {}
     for member in plan.members:
-        if on_measure is not None and cost_kind(member.config) not in cache.costs:
-            on_measure(member.config)
         seconds = member.runs * cache.get(member.config).run_seconds(member.config.protocol)
         key = (member.label, member.config.agent, member.config.env)
         by_group[key] = by_group.get(key, 0.0) + seconds

@@ -24,10 +24,10 @@ from sqlalchemy.orm import Session
 from aectl.config import RunConfig
 from aectl.db import Config, Evaluation, Job, Result, Sweep, SweepMember, init_schema, make_engine, pack
 from aectl.reports import Selection, load_study, open_database
-from aectl.reports.curves import learning_curve, moving_average
+from aectl.reports.curves import LearningCurve, learning_curve, moving_average
 from aectl.reports.data import ReportError, load_curves
 from aectl.reports.figures import curves_figure, sensitivity_figure
-from aectl.reports.selection import best_settings, sensitivity, setting_scores, shortfalls, variants
+from aectl.reports.selection import Variant, best_settings, sensitivity, setting_scores, shortfalls, variants
 from aectl.reports.tables import best_params_table, format_sci, format_score, render
 
 AECTL = "/work/venv/bin/aectl"
@@ -350,6 +350,48 @@ def test_curves_figure_without_runs_has_only_means(toy):
         curves.append((variant, learning_curve(evaluations, dict(zip(mine["job_id"], mine["seed"])), 1)))
     ax = curves_figure(curves, {"Bimodal": False}).axes[0]
     assert sorted(line.get_gid() for line in ax.lines) == sorted(f"mean:{v.label}" for v in chosen)
+
+
+def _synthetic_curve(offset: float, runs: int = 3) -> LearningCurve:
+    steps = np.arange(0, 50, 5)
+    values = {seed: (steps, offset + 0.01 * steps + 0.1 * seed) for seed in range(runs)}
+    stacked = np.stack([v for _, v in values.values()])
+    return LearningCurve(steps, stacked.mean(0), stacked.std(0, ddof=1) / math.sqrt(runs),
+                         np.full(len(steps), runs), values, window=1, diverged=0)
+
+
+def test_many_bimodal_series_get_a_panel_each_and_few_share_one():
+    def variant(i):
+        return Variant("s", "Bimodal", f"V{i}", "ae", ("actor_lr",), f"V{i}")
+    many = [(variant(i), _synthetic_curve(i)) for i in range(7)]
+    figure = curves_figure(many, {"Bimodal": True}, title="Figure X")
+    shown = [ax for ax in figure.axes if ax.get_visible()]
+    assert len(shown) == 7 and len(figure.axes) == 10           # a 2 x 5 grid, three panels hidden
+    for ax, (v, curve) in zip(shown, many):                     # each panel: one variant, its runs and mean
+        assert ax.get_title() == f"{v.name} (3 runs)"
+        assert {line.get_gid() for line in ax.lines} == {f"mean:{v.name}"} | {f"run:{v.name}:{s}" for s in range(3)}
+        np.testing.assert_allclose([l for l in ax.lines if l.get_gid() == f"mean:{v.name}"][0].get_ydata(), curve.mean)
+    assert shown[0].get_shared_y_axes().joined(shown[0], shown[6])   # comparable at a glance
+    assert figure.texts[0].get_text().startswith("Figure X\nBimodal: best setting")
+    few = curves_figure(many[:4], {"Bimodal": True})
+    assert len(few.axes) == 1 and len([l for l in few.axes[0].lines if l.get_gid().startswith("mean:")]) == 4
+    # without per-run lines (Pendulum, say) every series shares one panel, whatever their number
+    assert len(curves_figure(many, {"Bimodal": False}).axes) == 1
+    # the legend sits outside the panels, one for all
+    assert len(few.legends) == 1 and few.axes[0].get_legend() is None
+    # two panels: a series keeps its colour in both, the legend names it once, each title counts runs
+    two = [(Variant("s", env, f"V{i}", "ae", (), f"V{i}"), _synthetic_curve(i, runs=2 + i))
+           for env in ("Pendulum", "Hopper") for i in range(2)]
+    figure = curves_figure(two, {})
+    colours = [{l.get_gid(): l.get_color() for l in ax.lines} for ax in figure.axes]
+    assert colours[0] == colours[1] and colours[0]["mean:V0"] != colours[0]["mean:V1"]
+    assert [t.get_text() for t in figure.legends[0].get_texts()] == ["V0", "V1"]
+    assert figure.axes[1].get_title() == "Hopper: best setting of each variant (2 to 3 runs)"
+    # a run of one evaluation is still visible: its point is marked
+    single = _synthetic_curve(0)
+    single = LearningCurve(single.steps[:1], single.mean[:1], single.se[:1], single.count[:1],
+                           {0: (single.steps[:1], single.mean[:1])}, window=1, diverged=0)
+    assert curves_figure([(many[0][0], single)], {}).axes[0].lines[-1].get_marker() == "o"
 
 
 def test_shortfall_warnings_name_the_variants(toy):

@@ -27,7 +27,9 @@ from aectl.reports.tables import format_sci, format_value
 
 FIGURE_FORMATS = (".png", ".pdf", ".svg")
 PANEL_SIZE = (5.0, 3.6)
-PANEL_LEGEND_MAX = 10      # more series than this: one legend under the figure instead of one per panel
+LEGEND_WIDTH = 2.4         # inches added on the right for the legend the panels share
+SMALL_MULTIPLES_FROM = 5   # this many series with every run drawn: a panel per series, as the study draws them
+SMALL_MULTIPLES_COLUMNS = 5
 
 
 def check_output(path: str | os.PathLike) -> Path:
@@ -48,10 +50,11 @@ def save_figure(figure: Figure, path: str | os.PathLike) -> Path:
     return path
 
 
-def variant_colors(chosen: list[Variant]) -> dict[tuple[str, str, str], Any]:
-    """One colour per variant, the same in every panel."""
-    cmap = matplotlib.colormaps["tab10" if len(chosen) <= 10 else "tab20"]
-    return {v.key: cmap(i % cmap.N) for i, v in enumerate(chosen)}
+def variant_colors(chosen: list[Variant]) -> dict[str, Any]:
+    """One colour per series name, so that a series has the same colour in every panel."""
+    names = list(dict.fromkeys(v.name for v in chosen))
+    cmap = matplotlib.colormaps["tab10" if len(names) <= 10 else "tab20"]
+    return {name: cmap(i % cmap.N) for i, name in enumerate(names)}
 
 
 def _grid(rows: int, cols: int) -> tuple[Figure, np.ndarray]:
@@ -90,27 +93,27 @@ def sensitivity_figure(sens: pd.DataFrame, chosen: list[Variant], styles: dict |
                                     styles)
             ax.set_title(f"{env}: {PANEL_TITLES.get(panel, panel.replace('_', ' '))}", fontsize=10)
             ax.set_ylabel("Mean evaluation return (area under curve)")
-    _legends(figure, axes, len(chosen))
+    _legends(figure, axes)
     if title:
         figure.suptitle(title, fontsize=11)
     return figure
 
 
-def _legends(figure: Figure, axes: np.ndarray, series: int) -> None:
-    """A legend per panel for a few series; one shared legend under the panels for many."""
-    used = [ax for ax in axes.flat if ax.get_visible() and ax.lines]
-    if series <= PANEL_LEGEND_MAX:
-        for ax in used:
-            ax.legend(fontsize=7)
-        return
+def _legends(figure: Figure, axes: np.ndarray) -> None:
+    """One legend for all panels, right of them: a variant has the same colour in every panel, and a
+    legend inside a panel hides the curves it explains."""
     handles: dict[str, Any] = {}
-    for ax in used:
-        for handle, label in zip(*ax.get_legend_handles_labels()):
-            handles.setdefault(label, handle)
-    columns = min(4, max(1, len(handles) // 8 + 1))
-    figure.legend(list(handles.values()), list(handles), loc="outside lower center", fontsize=7, ncols=columns)
+    for ax in axes.flat:
+        if ax.get_visible():
+            for handle, label in zip(*ax.get_legend_handles_labels()):
+                handles.setdefault(label, handle)
+    if not handles:
+        return
+    columns = 1 if len(handles) <= 24 else 2
+    figure.legend(list(handles.values()), list(handles), loc="outside right center", fontsize=7, ncols=columns,
+                  frameon=False)
     width, height = figure.get_size_inches()
-    figure.set_size_inches(width, height + 0.17 * math.ceil(len(handles) / columns))   # room for it
+    figure.set_size_inches(width + LEGEND_WIDTH * columns, height)
 
 
 def _error_bars(points: pd.DataFrame, y: np.ndarray):
@@ -139,7 +142,7 @@ def _draw_sensitivity_panel(ax, data: pd.DataFrame, chosen: list[Variant], color
         y = mine["score"].to_numpy(dtype=float)
         finite = np.isfinite(y)
         drawn = ax.errorbar(x, np.where(finite, y, np.nan), yerr=_error_bars(mine, y), marker="o",
-                            markersize=4, capsize=3, linewidth=1.4, color=colors[variant.key], label=variant.name,
+                            markersize=4, capsize=3, linewidth=1.4, color=colors[variant.name], label=variant.name,
                             linestyle=(styles or {}).get(variant.key, "-"))
         data_line, _caps, bars = drawn.lines
         data_line.set_gid(f"score:{variant.name}")
@@ -155,7 +158,7 @@ def _draw_sensitivity_panel(ax, data: pd.DataFrame, chosen: list[Variant], color
         low, high = ax.get_ylim()
         floor = low if math.isfinite(low) else 0.0
         for i, (xi, variant) in enumerate(diverged_points):
-            ax.plot([xi], [floor], linestyle="none", marker="v", markersize=7, color=colors[variant.key],
+            ax.plot([xi], [floor], linestyle="none", marker="v", markersize=7, color=colors[variant.name],
                     gid=f"diverged:{variant.name}", label="diverged (-inf)" if i == 0 else "_nolegend_",
                     clip_on=False)
         ax.set_ylim(low, high)
@@ -177,36 +180,88 @@ def curves_figure(curves: list[tuple[Variant, LearningCurve]], per_run_lines: di
                   styles: dict | None = None, title: str | None = None, envs: list[str] | None = None) -> Figure:
     """One panel per env: each variant's mean curve, its band (± se or a bootstrap), optionally each run.
 
-    ``styles`` maps a variant key to a matplotlib line style (the study draws earlier results
-    dotted in Figure 9.3); ``envs`` fixes the panel order (default: as the curves come).
+    Where every run is drawn (Bimodal) and there are many variants, overlaid runs would hide each
+    other: one env then gets small multiples, a panel per variant with its runs faint and its mean
+    dark, on shared axes, as the study draws its Bimodal figures. ``styles`` maps a variant key to a
+    matplotlib line style (the study draws earlier results dotted in Figure 9.3); ``envs`` fixes the
+    panel order (default: as the curves come). Artists' gids: ``mean:<name>``, ``se:<name>`` (the
+    band) and ``run:<name>:<seed>``.
     """
     envs = envs or list(dict.fromkeys(v.env for v, _ in curves))
-    figure, axes = _grid(1, len(envs))
     colors = variant_colors([v for v, _ in curves])
     styles = styles or {}
+    if len(envs) == 1 and per_run_lines.get(envs[0], False) and len(curves) >= SMALL_MULTIPLES_FROM:
+        return _small_multiples(curves, envs[0], colors, styles, title)
+    figure, axes = _grid(1, len(envs))
     for c, env in enumerate(envs):
         ax = axes[0, c]
-        for variant, curve in curves:
-            if variant.env != env:
-                continue
-            color = colors[variant.key]
-            if per_run_lines.get(env, False):
-                for seed, (steps, values) in curve.runs.items():
-                    ax.plot(steps, values, color=color, alpha=0.15, linewidth=0.6,
-                            gid=f"run:{variant.name}:{seed}", label="_nolegend_", zorder=1)
-            runs = len(curve.runs)
-            note = f"{runs} runs" + (f", {curve.diverged} diverged" if curve.diverged else "")
-            ax.fill_between(curve.steps, curve.low, curve.high,
-                            color=color, alpha=0.25, linewidth=0, gid=f"se:{variant.name}", zorder=2)
-            ax.plot(curve.steps, curve.mean, color=color, linewidth=1.6, label=f"{variant.name} ({note})",
-                    gid=f"mean:{variant.name}", zorder=3, linestyle=styles.get(variant.key, "-"))
-        windows = {curve.window for v, curve in curves if v.env == env}
-        smoothing = "" if windows <= {1} else f", moving average of {'/'.join(map(str, sorted(windows)))}"
-        ax.set_title(f"{env}: best setting of each variant{smoothing}", fontsize=10)
-        ax.set_xlabel("Training steps")
-        ax.set_ylabel("Mean evaluation return")
-        ax.grid(alpha=0.3)
-    _legends(figure, axes, len(curves))
+        mine = [(variant, curve) for variant, curve in curves if variant.env == env]
+        for variant, curve in mine:
+            # One panel: the legend can say each series' runs; several: each panel's title does.
+            label = f"{variant.name} ({_runs_note(curve)})" if len(envs) == 1 else variant.name
+            _draw_curve(ax, variant, curve, colors[variant.name], styles.get(variant.key, "-"),
+                        per_run_lines.get(env, False), label)
+        runs = "" if len(envs) == 1 else _runs_range(mine)
+        ax.set_title(f"{env}: best setting of each variant{runs}{_smoothing(mine)}", fontsize=10)
+        _curve_axes(ax)
+    _legends(figure, axes)
     if title:
         figure.suptitle(title, fontsize=11)
     return figure
+
+
+def _small_multiples(curves, env: str, colors, styles, title: str | None) -> Figure:
+    columns = min(SMALL_MULTIPLES_COLUMNS, len(curves))
+    rows = math.ceil(len(curves) / columns)
+    figure = Figure(figsize=(3.0 * columns, 2.4 * rows + 0.4), layout="constrained")
+    axes = figure.subplots(rows, columns, squeeze=False, sharex=True, sharey=True)
+    for ax, (variant, curve) in zip(axes.flat, curves):
+        _draw_curve(ax, variant, curve, colors[variant.name], styles.get(variant.key, "-"), True, variant.name)
+        ax.set_title(f"{variant.name} ({_runs_note(curve)})", fontsize=9)
+        ax.grid(alpha=0.3)
+    for ax in list(axes.flat)[len(curves):]:
+        ax.set_visible(False)
+    for ax in axes[-1]:
+        ax.set_xlabel("Training steps")
+    for ax in axes[:, 0]:
+        ax.set_ylabel("Mean evaluation return")
+    heading = f"{env}: best setting of each variant; faint lines are runs, the dark line their mean{_smoothing(curves)}"
+    figure.suptitle(f"{title}\n{heading}" if title else heading, fontsize=11)
+    return figure
+
+
+def _draw_curve(ax, variant: Variant, curve: LearningCurve, color, style: str, per_run: bool,
+                label: str) -> None:
+    if per_run:
+        for seed, (steps, values) in curve.runs.items():
+            ax.plot(steps, values, color=color, alpha=0.15, linewidth=0.6,
+                    gid=f"run:{variant.name}:{seed}", label="_nolegend_", zorder=1)
+    ax.fill_between(curve.steps, curve.low, curve.high,
+                    color=color, alpha=0.25, linewidth=0, gid=f"se:{variant.name}", zorder=2)
+    # A curve of one or two evaluations (a very short run) would be an invisible line: mark its points.
+    ax.plot(curve.steps, curve.mean, color=color, linewidth=1.6, label=label, gid=f"mean:{variant.name}",
+            zorder=3, linestyle=style, marker="o" if len(curve.steps) < 3 else None, markersize=4)
+
+
+def _runs_note(curve: LearningCurve) -> str:
+    runs = len(curve.runs)
+    return f"{runs} run{'s' if runs != 1 else ''}" + (f", {curve.diverged} diverged" if curve.diverged else "")
+
+
+def _runs_range(curves) -> str:
+    counts = sorted({len(curve.runs) for _, curve in curves})
+    if not counts:
+        return ""
+    text = f"{counts[0]}" if len(counts) == 1 else f"{counts[0]} to {counts[-1]}"
+    return f" ({text} run{'s' if counts[-1] != 1 else ''})"
+
+
+def _smoothing(curves) -> str:
+    windows = {curve.window for _, curve in curves}
+    return "" if windows <= {1} else f", moving average of {'/'.join(map(str, sorted(windows)))}"
+
+
+def _curve_axes(ax) -> None:
+    ax.set_xlabel("Training steps")
+    ax.set_ylabel("Mean evaluation return")
+    ax.grid(alpha=0.3)
