@@ -179,8 +179,8 @@ class CostCache:
 
 @dataclasses.dataclass(frozen=True)
 class Estimate:
-    core_seconds: float
-    by_group: dict[tuple[str, str, str], float]     # (label, agent, env) -> core-seconds
+    core_seconds: float                             # every job once
+    by_group: dict[tuple[str, str, str], float]     # (label, agent, env) -> core-seconds of its jobs
 
     def wall_seconds(self, procs: int) -> float:
         """Wall time with ``procs`` workers on as many free cores (a sweep's jobs are independent)."""
@@ -188,13 +188,18 @@ class Estimate:
 
 
 def estimate(plan, cache: CostCache) -> Estimate:
-    """Core-seconds of every job of ``plan`` (a sweeps.SweepPlan), measuring the kinds not yet cached."""
+    """Core-seconds of every job of ``plan`` (a sweeps.SweepPlan), measuring the kinds not yet cached.
+
+    A configuration that two labels share (a variant two figures draw) runs once: each label's
+    group counts it, the total counts it once, with the most runs any label asks of it."""
     by_group: dict[tuple[str, str, str], float] = {}
+    per_config: dict[str, float] = {}
     for member in plan.members:
         seconds = member.runs * cache.get(member.config).run_seconds(member.config.protocol)
         key = (member.label, member.config.agent, member.config.env)
         by_group[key] = by_group.get(key, 0.0) + seconds
-    return Estimate(sum(by_group.values()), by_group)
+        per_config[member.config_id] = max(per_config.get(member.config_id, 0.0), seconds)
+    return Estimate(sum(per_config.values()), by_group)
 
 
 def hours_text(seconds: float) -> str:

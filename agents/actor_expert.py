@@ -33,6 +33,7 @@ from agents.params import AgentParams, param
 from agents.picnn_network import PICNNHead
 from agents.registry import register
 from agents.replay import Batch
+from agents.targets import next_state_values
 
 ACTOR_STD_SCALE = 1.0  # std = exp(tanh(.)) lies in [e^-1, e]
 
@@ -153,12 +154,7 @@ class ActorExpert(Agent):
         return expert_loss + actor_loss
 
     def update_expert(self, batch: Batch) -> float:
-        with torch.no_grad():
-            next_action = self.net.greedy(batch.next_obs)
-        if self.params.ascent_for_target:
-            next_action = self.ascend(batch.next_obs, next_action)
-        with torch.no_grad():
-            target = batch.rewards + self.params.gamma * batch.not_done * self.target.q(batch.next_obs, next_action)
+        target = batch.rewards + self.params.gamma * batch.not_done * next_state_values(batch, self.target_value)
         loss = F.mse_loss(self.net.q(batch.obs, batch.actions), target)
         descend(self.expert_optimizer, loss)
         if self.net.concave:
@@ -178,6 +174,15 @@ class ActorExpert(Agent):
         # without gradients.
         descend(self.actor_optimizer, loss)
         return loss.item()
+
+    def target_value(self, next_obs: torch.Tensor) -> torch.Tensor:
+        """Q_target(s', greedy action of the online Actor at s'), optionally improved by ascent."""
+        with torch.no_grad():
+            next_action = self.net.greedy(next_obs)
+        if self.params.ascent_for_target:
+            next_action = self.ascend(next_obs, next_action)
+        with torch.no_grad():
+            return self.target.q(next_obs, next_action)
 
     def add_uniform_samples(self, samples: torch.Tensor) -> torch.Tensor:
         """Replace the first ``uniform_fraction`` of each state's samples by uniform actions."""

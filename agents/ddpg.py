@@ -34,6 +34,7 @@ from agents.networks import LateFusionQ, StateLayer, adam, descend, hidden_layer
 from agents.params import AgentParams, param
 from agents.registry import register
 from agents.replay import Batch
+from agents.targets import next_state_values
 
 
 @dataclasses.dataclass(frozen=True)
@@ -104,11 +105,13 @@ class DDPG(Agent):
 
     def update_critic(self, batch: Batch) -> float:
         with torch.no_grad():
-            next_features = self.target.shared(batch.next_obs)  # once, for both target branches
-            next_q = self.target.critic(next_features, self.target.policy(next_features))
-            target = batch.rewards + self.params.gamma * batch.not_done * next_q
+            target = batch.rewards + self.params.gamma * batch.not_done * next_state_values(batch, self.target_value)
         loss = F.mse_loss(self.net.q(batch.obs, batch.actions), target)
         return descend(self.critic_optimizer, loss)
+
+    def target_value(self, next_obs: torch.Tensor) -> torch.Tensor:
+        next_features = self.target.shared(next_obs)  # once, for both target branches
+        return self.target.critic(next_features, self.target.policy(next_features))
 
     def update_actor(self, obs: torch.Tensor) -> float:
         features = self.net.shared(obs)

@@ -33,6 +33,7 @@ from agents.networks import HIDDEN, StateLayer, adam, descend, hidden_layer, out
 from agents.params import AgentParams, param
 from agents.registry import register
 from agents.replay import Batch
+from agents.targets import next_state_values
 
 LOG_DIAGONAL_BOUND = 5.0  # L's diagonal is exp(clip(., -5, 5)), so P stays invertible
 
@@ -111,7 +112,7 @@ class NAF(Agent):
     # -- learning ----------------------------------------------------------------------------------
     def update(self, batch: Batch) -> float:
         with torch.no_grad():
-            target = batch.rewards + self.params.gamma * batch.not_done * self.target.value(batch.next_obs)
+            target = batch.rewards + self.params.gamma * batch.not_done * next_state_values(batch, self.target.value)
         loss = F.mse_loss(self.net.q(batch.obs, batch.actions), target)
         descend(self.optimizer, loss)
         soft_update(self.target, self.net, self.params.tau)

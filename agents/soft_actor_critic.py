@@ -36,6 +36,7 @@ from agents.networks import StateActionQ, StateLayer, adam, descend, hidden_laye
 from agents.params import AgentParams, param
 from agents.registry import register
 from agents.replay import Batch
+from agents.targets import next_state_values
 
 LOG_STD_SCALE = 1.0  # pre-squash log-std = 1.0 * tanh(.), std in [e^-1, e]
 LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
@@ -133,7 +134,8 @@ class SoftActorCritic(Agent):
 
         # Both value targets come from the same sample, taken before the policy step.
         with torch.no_grad():
-            q_target = p.reward_scale * batch.rewards + p.gamma * batch.not_done * self.v_target(batch.next_obs)[:, 0]
+            next_v = next_state_values(batch, lambda s: self.v_target(s)[:, 0])
+            q_target = p.reward_scale * batch.rewards + p.gamma * batch.not_done * next_v
             v_target = q_of_policy - log_prob
         q_loss = 0.5 * F.mse_loss(self.q(batch.obs, batch.actions), q_target)
         v_loss = 0.5 * F.mse_loss(self.v(batch.obs)[:, 0], v_target)

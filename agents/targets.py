@@ -1,8 +1,15 @@
-"""Next-state values for Q-learning targets, computed only where a transition bootstraps.
+"""Next-state values for targets, computed only where a transition bootstraps.
 
-The Q-learning baselines find their maximising action by a search (CEM, a grid, bundle entropy),
-which is the expensive part of an update. A terminal transition does not bootstrap, so its next
-state needs no search at all; on Bimodal every transition is terminal.
+A terminal transition does not bootstrap: its target is the reward, whatever the next state's
+value (gamma x 0 x v is 0 for every finite v). On Bimodal every transition is terminal.
+
+    bootstrapped_values   the values of the bootstrapping transitions only; for the Q-learning
+                          baselines, whose maximising action is a search (CEM, a grid, bundle
+                          entropy), the expensive part of an update
+    next_state_values     the whole batch's values, or none when no transition bootstraps: for the
+                          agents whose next-state value is a forward pass or two, where a batch
+                          computed in part would change the numbers of the rest (other matrix
+                          shapes) for a saving of a few rows
 """
 
 from __future__ import annotations
@@ -12,6 +19,14 @@ from typing import Callable
 import torch
 
 from agents.replay import Batch
+
+
+def next_state_values(batch: Batch, value_of: Callable[[torch.Tensor], torch.Tensor]) -> torch.Tensor:
+    """``value_of(next states)`` [B], or zeros without computing it when no transition bootstraps
+    (the targets are the same, bitwise). ``value_of`` must draw no random numbers."""
+    if batch.not_done.any():
+        return value_of(batch.next_obs)
+    return torch.zeros_like(batch.rewards)
 
 
 def bootstrapped_values(batch: Batch, value_of: Callable[[torch.Tensor], torch.Tensor]) -> torch.Tensor:

@@ -38,6 +38,7 @@ from agents.networks import HIDDEN, adam, descend, hidden_layer, output_layer, s
 from agents.params import AgentParams, param
 from agents.registry import register
 from agents.replay import Batch
+from agents.targets import next_state_values
 
 SMOOTHING_EPS = 1e-5     # keeps a weight finite at a control point
 SMOOTHING_INIT = 3e-3    # learned smoothing logits start near 0, c_i near 1/2
@@ -120,7 +121,7 @@ class WireFitting(Agent):
     # -- learning ----------------------------------------------------------------------------------
     def update(self, batch: Batch) -> float:
         with torch.no_grad():
-            target = batch.rewards + self.params.gamma * batch.not_done * self.target.max_q(batch.next_obs)
+            target = batch.rewards + self.params.gamma * batch.not_done * next_state_values(batch, self.target.max_q)
         loss = F.mse_loss(self.net(batch.obs, batch.actions), target)
         descend(self.optimizer, loss)
         soft_update(self.target, self.net, self.params.tau)

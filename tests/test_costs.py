@@ -62,6 +62,34 @@ def test_a_sweep_estimate_is_the_sum_of_its_runs(tmp_path):
     assert math.isclose(estimate.wall_seconds(2), estimate.core_seconds / 2)
 
 
+def test_a_configuration_two_labels_share_is_counted_once(tmp_path):
+    path = tmp_path / "shared.toml"
+    path.write_text("""
+[[experiments]]
+label = "A"
+agent = "ddpg"
+env = "Bimodal"
+runs = 2
+params = { actor_lr = [1e-3, 1e-2] }
+
+[[experiments]]
+label = "B"
+agent = "ddpg"
+env = "Bimodal"
+runs = 3
+params = { actor_lr = 1e-2 }
+""")
+    plan = sweeps.plan_sweep(sweeps.load_sweep(str(path)))
+    assert len(plan.job_keys()) == 2 + 3                 # 1e-3 twice; 1e-2 shared, three runs
+    cache = CostCache(tmp_path / "costs.json")
+    fill(cache, [plan], RunCost(1e-3, 1e-2))
+    estimate = costs.estimate(plan, cache)
+    per_run = 750 * 1e-3 + 151 * 1e-2
+    assert math.isclose(estimate.core_seconds, 5 * per_run)
+    assert math.isclose(estimate.by_group[("A", "ddpg", "Bimodal")], 4 * per_run)
+    assert math.isclose(estimate.by_group[("B", "ddpg", "Bimodal")], 3 * per_run)
+
+
 def test_the_cache_keeps_measurements_per_machine_and_survives_a_bad_file(tmp_path):
     path = tmp_path / "costs.json"
     config = RunConfig.build("ddpg", "Bimodal")
