@@ -221,6 +221,17 @@ def test_a_config_in_two_sweeps_shares_its_jobs(tmp_path, sqlite_url):
     assert shown["groups"][0]["swept"] == {"actor_lr": 2}
 
 
+def test_a_coarse_sweep_records_its_scale_and_shares_the_full_grids_jobs(sqlite_url):
+    engine = make_engine(sqlite_url)
+    coarse = sweeps.create_sweep(engine, sweeps.load_sweep("bimodal-ae"), runs=1, grid_stride=2,
+                                 name="ae-coarse")
+    full = sweeps.create_sweep(engine, sweeps.load_sweep("bimodal-ae"), runs=1, name="ae-full")
+    assert (coarse.jobs, full.jobs, full.new_jobs) == (16, 49, 33)   # the 16 coarse jobs are the full grid's
+    assert sweeps.show_sweep(engine, "ae-coarse")["scale"] == {"grid_stride": 2, "runs": 1}
+    with pytest.raises(SweepError, match="already exists with scale grid_stride=2, runs=1"):
+        sweeps.create_sweep(engine, sweeps.load_sweep("bimodal-ae"), runs=1, name="ae-coarse")
+
+
 def test_existing_sweep_with_another_scale_is_refused(tmp_path, sqlite_url):
     engine = make_engine(sqlite_url)
     sweeps.create_sweep(engine, sweeps.load_sweep(small(tmp_path)))
