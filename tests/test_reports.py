@@ -405,6 +405,7 @@ def test_shortfall_warnings_name_the_variants(toy):
 def test_best_params_table_formats(toy):
     _, study, chosen, scores, db, ids = toy
     table = best_params_table(study, chosen, best_settings(scores), scores)
+    assert table.title == "Best settings: Bimodal (sweep toy), at full scale"
     rows = {row[0]: row for row in table.rows}
     assert rows["AE"][1:4] == ["1e-3", "1e-1", "-"]
     assert rows["AC"][1:4] == ["1e-3", "1e-2", "-"]
@@ -852,6 +853,7 @@ def test_figure_draws_the_expected_series_from_a_complete_study(tmp_path, cli):
         np.testing.assert_allclose(line.get_ydata(), np.mean([db.curves[(cid, s)] for s in range(3)], axis=0))
         assert len([l for l in ax.lines if (l.get_gid() or "").startswith(f"run:{label}:")]) == 3   # faint runs
     assert ax.get_xlabel() == "Training steps"
+    assert drawn.tables[0].title.endswith(", at runs=3, train_steps=35")     # the tables say the scale too
     records = {r["label"]: r for r in drawn.tables[0].records}
     assert all(records[label]["actor_lr"] == 1e-2 and records[label]["window"] == 1 for label in EVAL_ACTION_LABELS)
     # a second sweep from the same preset makes the choice ambiguous until --sweep names one

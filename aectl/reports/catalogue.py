@@ -282,7 +282,7 @@ def draw_figure(engine: Engine, figure_id: str, *, sweeps: tuple[str, ...] = (),
             raise ReportError(f"figure {spec.id}: no series sweeps {', '.join(spec.params)}")
         sens = pd.concat(pieces, ignore_index=True)
         figure = drawing.sensitivity_figure(sens, chosen, styles=styles, title=title)
-        made = tables.sensitivity_tables(sens, chosen, interval, reduce)
+        made = tables.sensitivity_tables(sens, chosen, interval, reduce, scale)
     return DrawnFigure(spec, figure, made, missing, warnings, scale)
 
 

@@ -156,7 +156,8 @@ def best_params_table(study: Study, chosen: list[Variant], best: pd.DataFrame, s
                   "settings": int(total["settings"]), "all_runs": int(total["total_runs"]),
                   "all_diverged": int(total["total_diverged"])}
         records.append({k: _plain(v) for k, v in record.items()})
-    title = "Best settings" + ("" if many_envs else f": {chosen[0].env}") + ("" if many_sweeps else f" (sweep {chosen[0].sweep})")
+    title = ("Best settings" + ("" if many_envs else f": {chosen[0].env}")
+             + ("" if many_sweeps else f" (sweep {chosen[0].sweep})") + f", at {study.scale_text(_sweeps(chosen))}")
     return Table(title, columns, rows, records, text_columns=columns.index("Actor LR"))
 
 
@@ -199,8 +200,9 @@ def wins_by_variant(wins: pd.DataFrame, study: Study, chosen: list[Variant], fmt
 
 # -- sensitivity ---------------------------------------------------------------------------------
 def sensitivity_tables(sens: pd.DataFrame, chosen: list[Variant], interval: Interval | None = None,
-                       reduce: str = "best") -> list[Table]:
-    """One table per (env, panel): a row per variant, a column per value of the parameter."""
+                       reduce: str = "best", scale: str | None = None) -> list[Table]:
+    """One table per (env, panel): a row per variant, a column per value of the parameter; ``scale``
+    (the sweeps' scale, as Study.scale_text says it) ends each title."""
     interval = interval or Interval()
     names = {v.key: v.name for v in chosen}
     order = {v.key: i for i, v in enumerate(chosen)}
@@ -223,7 +225,8 @@ def sensitivity_tables(sens: pd.DataFrame, chosen: list[Variant], interval: Inte
         records = [{k: _plain(v) for k, v in record.items()}
                    for record in group.drop(columns=["panel"]).to_dict("records")]
         how = "best over the other parameters" if reduce == "best" else "other parameters held at the best setting"
-        tables.append(Table(f"{env}: sensitivity to {_param_title(panel)} ({how}; {interval.short()})",
+        at = f", at {scale}" if scale else ""
+        tables.append(Table(f"{env}: sensitivity to {_param_title(panel)} ({how}; {interval.short()}){at}",
                             columns, rows, records, text_columns=1 + show_param + show_held))
     return tables
 
@@ -260,7 +263,12 @@ def curves_table(study: Study, drawn: list[tuple[Variant, pd.Series, int]]) -> T
                   "score": row["score"], "se": row["se"], "runs": int(row["runs"]),
                   "planned_runs": int(row["planned"]), "diverged": int(row["diverged"]), "window": window}
         records.append({k: _plain(v) for k, v in record.items()})
-    return Table("Learning curves: best setting of each variant", columns, rows, records, text_columns=3)
+    scale = study.scale_text(_sweeps(v for v, _, _ in drawn))
+    return Table(f"Learning curves: best setting of each variant, at {scale}", columns, rows, records, text_columns=3)
+
+
+def _sweeps(chosen) -> list[str]:
+    return sorted({variant.sweep for variant in chosen})
 
 
 # -- writers -------------------------------------------------------------------------------------
