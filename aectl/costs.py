@@ -11,8 +11,8 @@ step gymnasium environments one by one (MuJoCo) are modelled from a few greedy a
 environment steps as episodes that all run to the time limit, because timing a whole one (10,000
 greedy actions) would take seconds per kind of run. Configurations that differ only in numbers
 that do not change the arithmetic (learning rates, discount, scales) are one kind and measured
-once. Runs that diverge, and episodes that end before the time limit, end early, so the estimate
-is an upper bound.
+once. The estimate is the time of one process on a free core: several processes on one machine
+each run slower (how much depends on the machine), and runs that diverge end early.
 """
 
 from __future__ import annotations
@@ -63,8 +63,11 @@ def measure(config: RunConfig) -> RunCost:
     from aectl.runner import Diverged, Run
 
     batch = config.protocol["batch_size"]
+    # Gradient ascent on Q stops once the actions settle, which on a barely trained Q they do at
+    # once, while later in a run it takes most of its steps: time it taking every step.
+    params = {**config.params, "ascent_tol": 0.0} if "ascent_tol" in config.params else config.params
     # Evaluations only where this function asks for one; a buffer no larger than the probe needs.
-    probe = dataclasses.replace(config, protocol={
+    probe = dataclasses.replace(config, params=params, protocol={
         **config.protocol, "train_steps": batch + WARM_UP_UPDATES + TIMED_STEPS[1] + 1, "eval_every": 10**9})
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
