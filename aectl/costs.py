@@ -22,6 +22,7 @@ import json
 import os
 import platform
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -172,9 +173,11 @@ class CostCache:
         stored[self.machine] = {kind: dataclasses.asdict(cost) for kind, cost in sorted(self.costs.items())}
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
-            temporary = self.path.with_suffix(".tmp")
-            temporary.write_text(json.dumps(stored, indent=1, sort_keys=True))
-            temporary.replace(self.path)
+            # A temporary file of this process's own, renamed over the cache: two listings at once
+            # never leave a half-written file, the last one's measurements win.
+            with tempfile.NamedTemporaryFile("w", dir=self.path.parent, prefix=".run-costs-", delete=False) as file:
+                file.write(json.dumps(stored, indent=1, sort_keys=True))
+            os.replace(file.name, self.path)
         except OSError:
             pass
         self.changed = False
