@@ -26,10 +26,16 @@ For every (agent, environment) it measures, one torch thread per process:
 
 For DDPG and SAC on Pendulum the peer is Stable-Baselines3 with matched settings: 200-200 networks,
 batch 32, one gradient step per environment step from the start (``learning_starts`` = batch),
-OU noise for DDPG, and for SAC one critic (``n_critics=1``) and a fixed entropy coefficient. The
-peer's run-steps/s is ``model.learn`` over the same number of steps *without* any evaluation, so
-the comparison is conservative for aectl, whose runs also evaluate. Its update is one call of
-``model.train(gradient_steps=1)``.
+OU noise for DDPG, and for SAC one critic (``n_critics=1``) and a fixed entropy coefficient. Two
+comparisons, each with the same work on both sides:
+
+- **run-steps/s**: with the protocol's evaluations. The peer's ``model.learn`` runs with an
+  ``EvalCallback`` evaluating 10 deterministic episodes every 100 steps, plus one evaluation
+  before training (``evaluate_policy``), as an aectl run evaluates at step 0 and every 100 steps.
+- **training only**: no evaluation on either side (aectl's run evaluates at step 0 only, 1 of
+  the 11 evaluations; the peer's ``learn`` runs without a callback).
+
+The peer's update is one call of ``model.train(gradient_steps=1)``.
 
 Every measurement runs in a fresh subprocess, and the repeats of all implementations are
 interleaved (aectl, peer, aectl, peer, ...), so that a busy machine slows them alike; ratios of one
@@ -114,8 +120,9 @@ class MatmulFlops:
         return self.mode.__exit__(*exc)
 
 
-def measure_aectl(agent: str, env: str, steps_scale: float, repeats: int) -> dict:
-    """Run-steps/s of one short run, then update time and FLOPs on a filled buffer."""
+def measure_aectl(agent: str, env: str, steps_scale: float, repeats: int, training_only: bool = False) -> dict:
+    """Run-steps/s of one short run (and, with ``training_only``, of one that evaluates only at
+    step 0), then update time and FLOPs on a filled buffer."""
     torch = _one_thread()
     import numpy as np
 
@@ -131,6 +138,12 @@ def measure_aectl(agent: str, env: str, steps_scale: float, repeats: int) -> dic
     started = time.perf_counter()
     result = run(config, seed=0)
     wall = time.perf_counter() - started
+    train_only = {}
+    if training_only:
+        quiet = RunConfig.build(agent, env, protocol={**protocol, "eval_every": protocol["train_steps"] + 1})
+        started = time.perf_counter()
+        steps = run(quiet, seed=0).steps
+        train_only = {"train_steps_per_s": steps / (time.perf_counter() - started)}
 
     torch.manual_seed(0)
     environment = make_env(env, seed=0)
@@ -164,15 +177,19 @@ def measure_aectl(agent: str, env: str, steps_scale: float, repeats: int) -> dic
     environment.close()
     return {"steps": result.steps, "wall_s": wall, "run_steps_per_s": result.steps / wall,
             "diverged": result.diverged, "update_ms": 1e3 * statistics.median(blocks),
-            "flops": counter.flops}
+            "flops": counter.flops, **train_only}
 
 
-def measure_peer(algorithm: str, steps: int, repeats: int) -> dict:
-    """Stable-Baselines3's DDPG or SAC on Pendulum with the settings matched to aectl's."""
+def measure_peer(algorithm: str, steps: int, repeats: int, eval_every: int, eval_episodes: int) -> dict:
+    """Stable-Baselines3's DDPG or SAC on Pendulum with the settings matched to aectl's: learning
+    alone, and learning with the study's evaluations (before training and every ``eval_every``
+    steps, ``eval_episodes`` deterministic episodes, as aectl's runs evaluate)."""
     torch = _one_thread()
     import gymnasium as gym
     import numpy as np
     from stable_baselines3 import DDPG, SAC
+    from stable_baselines3.common.callbacks import EvalCallback
+    from stable_baselines3.common.evaluation import evaluate_policy
     from stable_baselines3.common.noise import OrnsteinUhlenbeckActionNoise
 
     def build():
@@ -190,6 +207,14 @@ def measure_peer(algorithm: str, steps: int, repeats: int) -> dict:
     started = time.perf_counter()
     model = build()
     model.learn(total_timesteps=steps)
+    train_wall = time.perf_counter() - started
+
+    started = time.perf_counter()
+    evaluated = build()
+    eval_env = gym.make("Pendulum-v1")
+    evaluate_policy(evaluated, eval_env, n_eval_episodes=eval_episodes, deterministic=True)   # step 0
+    evaluated.learn(total_timesteps=steps, callback=EvalCallback(
+        eval_env, n_eval_episodes=eval_episodes, eval_freq=eval_every, deterministic=True, verbose=0))
     wall = time.perf_counter() - started
     for _ in range(5):
         model.train(gradient_steps=1, batch_size=BATCH)
@@ -202,6 +227,7 @@ def measure_peer(algorithm: str, steps: int, repeats: int) -> dict:
     with MatmulFlops() as counter:
         model.train(gradient_steps=1, batch_size=BATCH)
     return {"steps": steps, "wall_s": wall, "run_steps_per_s": steps / wall,
+            "train_steps_per_s": steps / train_wall,
             "update_ms": 1e3 * statistics.median(blocks), "flops": counter.flops}
 
 
@@ -264,9 +290,11 @@ def main(argv: list[str] | None = None) -> None:
     if args.measure:
         task = json.loads(args.measure)
         if task["kind"] == "peer":
-            out = measure_peer(task["algorithm"], task["steps"], task["repeats"])
+            out = measure_peer(task["algorithm"], task["steps"], task["repeats"], task["eval_every"],
+                               task["eval_episodes"])
         else:
-            out = measure_aectl(task["agent"], task["env"], task["steps_scale"], task["repeats"])
+            out = measure_aectl(task["agent"], task["env"], task["steps_scale"], task["repeats"],
+                                task.get("training_only", False))
         print(json.dumps(out))
         return
 
@@ -292,13 +320,16 @@ def main(argv: list[str] | None = None) -> None:
     cases = [(a, e) for e in args.envs for a in agents if compatible(a, e)]
     samples: dict[tuple, list[dict]] = {}
     for agent, env in cases:
-        jobs = [((name, agent, env), {"kind": "aectl", "agent": agent, "env": env,
-                                       "steps_scale": steps_scale, "repeats": repeats}, tree)
+        with_peer = have_peer and (agent, env) in PEERS
+        jobs = [((name, agent, env), {"kind": "aectl", "agent": agent, "env": env, "steps_scale": steps_scale,
+                                       "repeats": repeats, "training_only": with_peer}, tree)
                 for name, tree in trees.items()]
-        if have_peer and (agent, env) in PEERS:
-            steps = scaled_protocol(agent, env, steps_scale)["train_steps"]
+        if with_peer:
+            protocol = scaled_protocol(agent, env, steps_scale)
             jobs.append((("sb3", agent, env), {"kind": "peer", "algorithm": PEERS[agent, env],
-                                                "steps": steps, "repeats": repeats}, REPO))
+                                                "steps": protocol["train_steps"], "repeats": repeats,
+                                                "eval_every": protocol["eval_every"],
+                                                "eval_episodes": protocol["eval_episodes"]}, REPO))
         for _ in range(rounds):
             for key, task, tree in jobs:
                 samples.setdefault(key, []).append(in_subprocess(task, tree))
@@ -327,19 +358,23 @@ def print_progress(agent, env, samples, trees):
 
 def main_table(cases, samples) -> str:
     rows = ["| agent | environment | steps run | aectl run-steps/s | peer run-steps/s | ratio | "
-            "update ms | peer update ms | MFLOP per update | peer MFLOP |",
-            "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+            "update ms | peer update ms | MFLOP per update | peer MFLOP | aectl training only | "
+            "peer training only | ratio |",
+            "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for agent, env in cases:
         ours, peer = samples.get(("aectl", agent, env), []), samples.get(("sb3", agent, env), [])
         if any("error" in s for s in ours):
-            rows.append(f"| {agent} | {env} | error: {ours[0].get('error', '')} |||||||")
+            rows.append(f"| {agent} | {env} | error: {ours[0].get('error', '')} ||||||||||")
             continue
         ours_rate, peer_rate = median_of(ours, "run_steps_per_s"), median_of(peer, "run_steps_per_s")
         rows.append("| " + " | ".join([
             agent, env, f"{int(median_of(ours, 'steps'))}", fmt(ours_rate, ".0f"), fmt(peer_rate, ".0f"),
             fmt(ours_rate / peer_rate, ".2f") + ("x" if peer else ""), f"{median_of(ours, 'update_ms'):.2f}",
             fmt(median_of(peer, "update_ms"), ".2f"), f"{median_of(ours, 'flops') / 1e6:.1f}",
-            fmt(median_of(peer, "flops") / 1e6, ".1f")]) + " |")
+            fmt(median_of(peer, "flops") / 1e6, ".1f"), fmt(median_of(ours, "train_steps_per_s"), ".0f"),
+            fmt(median_of(peer, "train_steps_per_s"), ".0f"),
+            fmt(median_of(ours, "train_steps_per_s") / median_of(peer, "train_steps_per_s"), ".2f")
+            + ("x" if peer else "")]) + " |")
     return "\n".join(rows)
 
 
