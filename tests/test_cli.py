@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import csv
+import io
 import json
 import os
 import shutil
@@ -449,3 +451,26 @@ def test_a_database_from_a_newer_aectl_is_refused_and_left_alone(tmp_path):
     with engine.connect() as conn:
         assert conn.exec_driver_sql("SELECT value FROM schema_info").scalars().all() == ["999"]
     engine.dispose()
+
+
+def test_a_figure_with_a_mujoco_panel_from_real_runs(tmp_path):
+    """Figure 9.1 (Pendulum and HalfCheetah) end to end: presets at a reduced scale, a worker,
+    the figure, as a user runs them; the MuJoCo panel is drawn from real HalfCheetah runs."""
+    url = f"sqlite:///{tmp_path / 'better-action.db'}"
+    for preset in ("pendulum-better-action", "halfcheetah-better-action"):
+        created = aectl("sweep", "create", preset, "--runs", "1", "--train-steps", "40", "--grid-stride", "3", db=url)
+        assert created.returncode == 0, created.stderr
+    worker = aectl("worker", "--procs", "2", db=url, timeout=600)
+    assert worker.returncode == 0, worker.stderr
+    out = tmp_path / "figure-9.1.svg"
+    drawn = aectl("report", "figure", "9.1", "--out", str(out), "--format", "csv", db=url)
+    assert drawn.returncode == 0, drawn.stderr
+    rows = list(csv.DictReader(io.StringIO(drawn.stdout)))
+    labels = ["Actor-Expert", "Actor-Expert (ascent for target)", "Actor-Expert (ascent for evaluation)",
+              "Actor-Expert (ascent for target and evaluation)"]
+    assert [(r["env"], r["label"]) for r in rows] == [(env, label) for env in ("Pendulum", "HalfCheetah")
+                                                      for label in labels]
+    assert all(r["runs"] == "1" and r["diverged"] == "0" for r in rows)
+    assert "figure 9.1, grid_stride=3, runs=1, train_steps=40" in drawn.stderr
+    svg = out.read_text()
+    assert all(svg.count(f'id="mean:{label}"') == 2 for label in labels)   # one curve per panel
