@@ -21,7 +21,6 @@ import dataclasses
 import json
 import os
 import platform
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -83,10 +82,10 @@ def measure(config: RunConfig) -> RunCost:
             steps += 1
         step_s = (time.perf_counter() - started) / steps
         evaluation_s = _evaluation_seconds(run)
-    except (Diverged, RuntimeError, ValueError):
+    except (Diverged, RuntimeError, ValueError) as error:
         # A setting that diverges within a few steps (non-finite numbers can also make an operation
         # fail, as in the runner) ends early: charge what it took per step so far.
-        if run.agent.parameters_finite() and not isinstance(sys.exc_info()[1], Diverged):
+        if not isinstance(error, Diverged) and run.agent.parameters_finite():
             raise
         step_s, evaluation_s = run.wall_time() / max(run.t, 1), 0.0
     finally:
