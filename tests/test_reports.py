@@ -7,6 +7,7 @@ every expected value below is computed by hand from the evaluation arrays the bu
 from __future__ import annotations
 
 import csv
+import dataclasses
 import hashlib
 import io
 import json
@@ -387,6 +388,8 @@ def test_many_bimodal_series_get_a_panel_each_and_few_share_one():
     assert colours[0] == colours[1] and colours[0]["mean:V0"] != colours[0]["mean:V1"]
     assert [t.get_text() for t in figure.legends[0].get_texts()] == ["V0", "V1"]
     assert figure.axes[1].get_title() == "Hopper: best setting of each variant (2 to 3 runs)"
+    two[3] = (two[3][0], dataclasses.replace(two[3][1], diverged=1))
+    assert curves_figure(two, {}).axes[1].get_title() == "Hopper: best setting of each variant (2 to 3 runs, 1 diverged)"
     # a run of one evaluation is still visible: its point is marked
     single = _synthetic_curve(0)
     single = LearningCurve(single.steps[:1], single.mean[:1], single.se[:1], single.count[:1],

@@ -249,11 +249,13 @@ def _runs_note(curve: LearningCurve) -> str:
 
 
 def _runs_range(curves) -> str:
+    """" (3 to 30 runs, 2 diverged)": the runs of a panel's series, for its title."""
     counts = sorted({len(curve.runs) for _, curve in curves})
     if not counts:
         return ""
     text = f"{counts[0]}" if len(counts) == 1 else f"{counts[0]} to {counts[-1]}"
-    return f" ({text} run{'s' if counts[-1] != 1 else ''})"
+    diverged = sum(curve.diverged for _, curve in curves)
+    return f" ({text} run{'s' if counts[-1] != 1 else ''}" + (f", {diverged} diverged" if diverged else "") + ")"
 
 
 def _smoothing(curves) -> str:
