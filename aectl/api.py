@@ -23,7 +23,7 @@ import pandas as pd
 from sqlalchemy.engine import Engine
 
 from aectl.reports import export as _export
-from aectl.reports.data import ReportError, Selection, load_study, open_database
+from aectl.reports.data import ReportError, Selection, load_study, open_database, reading
 from aectl.reports.curves import moving_average
 
 __all__ = ["ReportError", "best_settings", "connect", "curves", "episodes", "runs", "sensitivity",
@@ -39,11 +39,8 @@ def _engine(db) -> Iterator[Engine]:
     if isinstance(db, Engine):
         yield db
         return
-    engine = open_database(db)
-    try:
+    with reading(db) as engine:
         yield engine
-    finally:
-        engine.dispose()
 
 
 def _selection(sweep: str | None, env: str | None, label: str | Iterable[str] | None) -> Selection:

@@ -108,15 +108,12 @@ def build(path: Path, runs: int, seed: int = 0, log=print) -> dict:
 
 # -- what is timed -------------------------------------------------------------------------------
 def best_params(url: str, compare: bool = False, bootstrap: int = 0) -> str:
-    from aectl.reports import Selection, load_study, open_database, tables
+    from aectl.reports import Selection, load_study, reading, tables
     from aectl.reports.selection import best_setting_bootstrap, best_settings, setting_scores, variants
     from aectl.reports.thesis import compare_table
 
-    engine = open_database(url)
-    try:
+    with reading(url) as engine:
         study = load_study(engine, Selection())
-    finally:
-        engine.dispose()
     chosen, scores = variants(study), setting_scores(study)
     best = best_settings(scores)
     made = [compare_table(study, chosen, best)[0] if compare else tables.best_params_table(study, chosen, best, scores)]
@@ -129,14 +126,11 @@ def best_params(url: str, compare: bool = False, bootstrap: int = 0) -> str:
 
 
 def sensitivity(url: str, out: Path) -> None:
-    from aectl.reports import Selection, figures, load_study, open_database, tables
+    from aectl.reports import Selection, figures, load_study, reading, tables
     from aectl.reports.selection import sensitivity as sens_of, setting_scores, variants
 
-    engine = open_database(url)
-    try:
+    with reading(url) as engine:
         study = load_study(engine, Selection())
-    finally:
-        engine.dispose()
     chosen, scores = variants(study), setting_scores(study)
     sens = sens_of(study, scores, chosen, "value_lr")
     tables.render(tables.sensitivity_tables(sens, chosen), "md", io.StringIO())
@@ -144,27 +138,21 @@ def sensitivity(url: str, out: Path) -> None:
 
 
 def figure(url: str, figure_id: str, out: Path) -> None:
-    from aectl.reports import figures, open_database, tables
+    from aectl.reports import figures, reading, tables
     from aectl.reports.catalogue import draw_figure
 
-    engine = open_database(url)
-    try:
+    with reading(url) as engine:
         drawn = draw_figure(engine, figure_id)
-    finally:
-        engine.dispose()
     tables.render(drawn.tables, "md", io.StringIO())
     figures.save_figure(drawn.figure, out)
 
 
 def export_runs(url: str, out: Path) -> None:
-    from aectl.reports import open_database
+    from aectl.reports import reading
     from aectl.reports.export import export
 
-    engine = open_database(url)
-    try:
+    with reading(url) as engine:
         export(engine, out, "parquet", tables=["runs"])
-    finally:
-        engine.dispose()
 
 
 def median_time(fn, repeat: int) -> float:

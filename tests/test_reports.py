@@ -301,14 +301,19 @@ def test_moving_average_is_a_trailing_window_mean():
     assert len(moving_average(values, 6)) == 0
 
 
+def _setting_runs(engine, config_id: str):
+    """The toy study's AE runs of one setting, their seeds by job id, and their evaluations."""
+    runs = load_study(engine, Selection(sweep="toy", labels=("AE",))).runs
+    mine = runs[runs["config_id"] == config_id]
+    return mine, dict(zip(mine["job_id"], mine["seed"])), load_curves(engine, mine["job_id"])
+
+
 def test_learning_curve_smooths_each_run_then_averages(toy):
     engine, _, _, scores, db, ids = toy
     cid = ids["ae 0.001 0.1"]
-    study_runs = load_study(engine, Selection(sweep="toy", labels=("AE",))).runs
-    mine = study_runs[study_runs["config_id"] == cid]
-    evaluations = load_curves(engine, mine["job_id"])
+    mine, seeds, evaluations = _setting_runs(engine, cid)
     assert set(evaluations["job_id"]) == set(mine["job_id"])                 # only the runs asked for
-    curve = learning_curve(evaluations, dict(zip(mine["job_id"], mine["seed"])), window=3)
+    curve = learning_curve(evaluations, seeds, window=3)
     hand = []
     for seed in range(RUNS):
         y = db.curves[(cid, seed)]
@@ -321,8 +326,8 @@ def test_learning_curve_smooths_each_run_then_averages(toy):
 
     # a diverged run contributes the points it reached; later points average the others
     div = ids["ae 0.01 0.1"]
-    mine = study_runs[study_runs["config_id"] == div]
-    curve = learning_curve(load_curves(engine, mine["job_id"]), dict(zip(mine["job_id"], mine["seed"])), window=1)
+    _, seeds, evaluations = _setting_runs(engine, div)
+    curve = learning_curve(evaluations, seeds, window=1)
     assert list(curve.count[:3]) == [3, 3, 3] and set(curve.count[3:]) == {2}
     np.testing.assert_allclose(curve.mean[5], (db.curves[(div, 0)][5] + db.curves[(div, 2)][5]) / 2)
 
@@ -580,10 +585,7 @@ def test_interval_parsing():
 def test_learning_curve_band_is_the_bootstrap_when_asked(toy):
     engine, _, _, _, db, ids = toy
     cid = ids["ae 0.001 0.1"]
-    runs = load_study(engine, Selection(sweep="toy", labels=("AE",))).runs
-    mine = runs[runs["config_id"] == cid]
-    evaluations = load_curves(engine, mine["job_id"])
-    seeds = dict(zip(mine["job_id"], mine["seed"]))
+    _, seeds, evaluations = _setting_runs(engine, cid)
     plain = learning_curve(evaluations, seeds, window=1)
     np.testing.assert_allclose(plain.low, plain.mean - plain.se)
     boot = Interval("bootstrap", 0.95, 500, seed=1)

@@ -27,16 +27,13 @@ def export_command(
     Example: aectl export results --sweep bimodal-ae --format parquet
     """
     with user_errors():
-        from aectl.reports import ReportError, Selection, open_database
+        from aectl.reports import ReportError, Selection, reading
         from aectl.reports.export import TABLES, export
 
         try:
-            engine = open_database(db)
-            try:
+            with reading(db) as engine:
                 export(engine, out, fmt, Selection(sweep, env, tuple(label or ())), table or TABLES,
                        on_table=lambda name, path, rows: print(f"wrote {path} ({rows} rows)", file=sys.stderr))
-            finally:
-                engine.dispose()
         except ReportError as error:
             raise UserError(str(error)) from None
 

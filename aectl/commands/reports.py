@@ -59,17 +59,6 @@ def _checked_options(fmt: str, out: str, ci: str, resamples: int, seed: int):
     return figures.check_output(out), parse_interval(ci, resamples, seed)
 
 
-@contextmanager
-def _database(db):
-    from aectl.reports import open_database
-
-    engine = open_database(db)
-    try:
-        yield engine
-    finally:
-        engine.dispose()
-
-
 def _load(engine, sweep, env, labels):
     """The study, its variants with finished runs, their scored settings, and warnings to print.
 
@@ -116,13 +105,13 @@ def sensitivity_command(
     Example: aectl report sensitivity --sweep bimodal-ae --param expert_lr --out expert_lr.pdf --format md
     """
     with _report_errors():
-        from aectl.reports import figures, tables
+        from aectl.reports import figures, reading, tables
         from aectl.reports.selection import REDUCERS, sensitivity
 
         path, interval = _checked_options(fmt, out, ci, resamples, seed)
         if reduce not in REDUCERS:
             raise UserError(f"unknown reducer {reduce!r}; choose one of {', '.join(REDUCERS)}")
-        with _database(db) as engine:
+        with reading(db) as engine:
             study, chosen, scores, warnings = _load(engine, sweep, env, label)
         sens = sensitivity(study, scores, chosen, param, reduce=reduce, interval=interval)
         _warn(warnings)
@@ -158,7 +147,7 @@ def curves_command(
     Example: aectl report curves --sweep pendulum-ae --smooth 10 --out pendulum.pdf
     """
     with _report_errors():
-        from aectl.reports import figures, tables
+        from aectl.reports import figures, reading, tables
         from aectl.reports.curves import default_per_run_lines, default_window, learning_curve
         from aectl.reports.data import load_curves
         from aectl.reports.selection import best_settings
@@ -166,7 +155,7 @@ def curves_command(
         path, interval = _checked_options(fmt, out, ci, resamples, seed)
         if smooth is not None and smooth < 1:
             raise UserError(f"--smooth must be a window of at least 1 evaluation, got {smooth}")
-        with _database(db) as engine:
+        with reading(db) as engine:
             study, chosen, scores, warnings = _load(engine, sweep, env, label)
             best = best_settings(scores).set_index(["sweep", "env", "label"])
             # Curves only for the runs of the settings drawn: a few hundred of tens of thousands.
@@ -215,13 +204,13 @@ def best_params_command(
     Example: aectl best-params --sweep bimodal-ae --env Bimodal --compare --format md
     """
     with _report_errors():
-        from aectl.reports import tables
+        from aectl.reports import reading, tables
         from aectl.reports.selection import best_setting_bootstrap, best_settings
 
         tables.check_format(fmt, tables.BEST_PARAMS_FORMATS)
         if bootstrap and bootstrap < 10:
             raise UserError(f"--bootstrap needs at least 10 resamples, got {bootstrap}")
-        with _database(db) as engine:
+        with reading(db) as engine:
             study, chosen, scores, warnings = _load(engine, sweep, env, label)
         _warn(warnings)
         best = best_settings(scores)
@@ -269,7 +258,7 @@ def figure_command(
     Example: aectl report figure 6.4 --out figure-6.4.pdf
     """
     with _report_errors():
-        from aectl.reports import figures, tables
+        from aectl.reports import figures, reading, tables
         from aectl.reports.catalogue import draw_figure, figures as catalogue
 
         if figure_id is None:
@@ -281,7 +270,7 @@ def figure_command(
                           sys.stdout)
             return
         path, interval = _checked_options(fmt, out or f"figure-{figure_id}.png", ci, resamples, seed)
-        with _database(db) as engine:
+        with reading(db) as engine:
             drawn = draw_figure(engine, figure_id, sweeps=tuple(sweep or ()), allow_partial=allow_partial,
                                 interval=interval, reduce=reduce)
         if drawn.missing:

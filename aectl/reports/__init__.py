@@ -14,6 +14,6 @@
 ``docs/reports.md`` states the definitions; the command line lives in ``aectl/commands/reports.py``.
 """
 
-from aectl.reports.data import ReportError, Selection, load_study, open_database
+from aectl.reports.data import ReportError, Selection, load_study, open_database, reading
 
-__all__ = ["ReportError", "Selection", "load_study", "open_database"]
+__all__ = ["ReportError", "Selection", "load_study", "open_database", "reading"]

@@ -12,9 +12,10 @@ A *variant* is (sweep, env, label): the label comes from the sweep's membership 
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
-from typing import Any, Iterable
+from typing import Any, Iterable, Iterator
 
 import pandas as pd
 from sqlalchemy import and_, select
@@ -82,6 +83,16 @@ def describe_scale(scale: dict) -> str:
 def open_database(url: str | None) -> Engine:
     """A read-only engine on an existing aectl database, or a DatabaseError saying why not."""
     return open_queue(url, read_only=True)
+
+
+@contextlib.contextmanager
+def reading(url: str | None) -> Iterator[Engine]:
+    """``open_database`` for one block of reads; the engine's connections are closed after it."""
+    engine = open_database(url)
+    try:
+        yield engine
+    finally:
+        engine.dispose()
 
 
 def load_study(engine: Engine, selection: Selection = Selection()) -> Study:
