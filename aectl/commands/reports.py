@@ -117,7 +117,7 @@ def sensitivity_command(
         _warn(warnings)
         drawn = set(map(tuple, sens[["sweep", "env", "label"]].to_numpy()))
         chosen = [v for v in chosen if v.key in drawn]
-        scale = study.scale_text(sorted({v.sweep for v in chosen}))
+        scale = study.scale_of(chosen)
         tables.render(tables.sensitivity_tables(sens, chosen, interval, reduce, scale), fmt, sys.stdout)
         figures.save_figure(figures.sensitivity_figure(sens, chosen, title=f"Sensitivity, at {scale}"), path)
         print(f"wrote {path}", file=sys.stderr)
@@ -178,7 +178,7 @@ def curves_command(
             curves.append((variant, curve))
         per_run = {e: runs if runs is not None else default_per_run_lines(e) for e in {v.env for v in chosen}}
         tables.render([tables.curves_table(study, drawn)], fmt, sys.stdout)
-        scale = study.scale_text(sorted({v.sweep for v in chosen}))
+        scale = study.scale_of(chosen)
         figures.save_figure(figures.curves_figure(curves, per_run, title=f"Learning curves, at {scale}"), path)
         print(f"wrote {path}", file=sys.stderr)
 

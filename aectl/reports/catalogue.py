@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import json
 import tomllib
 from pathlib import Path
 from typing import Any
@@ -29,7 +28,8 @@ from sqlalchemy import select
 from sqlalchemy.engine import Engine
 
 from aectl.db import Config, Sweep, SweepMember
-from aectl.reports.data import VARIANT_KEYS, ReportError, Selection, Study, describe_scale, load_curves, load_study
+from aectl.reports.data import (VARIANT_KEYS, ReportError, Selection, Study, describe_scale, json_object, load_curves,
+                                load_study)
 from aectl.reports.uncertainty import Interval
 
 CATALOGUE_FILE = Path(__file__).resolve().parent.parent / "data" / "figures.toml"
@@ -124,7 +124,7 @@ def find_variants(engine: Engine, figure: FigureSpec, sweeps: tuple[str, ...] = 
     # A sweep answers for a preset it was made from or is named like, and, after those, for the
     # presets it includes (a sweep made from `thesis` answers for every preset of the study).
     origins = {name: ({src or "", name}, set(_included(spec))) for name, src, _, spec in sweep_rows}
-    scales = {name: _json_object(scale) for name, _, scale, _ in sweep_rows}
+    scales = {name: json_object(scale) for name, _, scale, _ in sweep_rows}
     holders: dict[tuple[str, str], list[str]] = {}
     for name, env, label in held:
         holders.setdefault((env, label), []).append(name)
@@ -173,16 +173,8 @@ def _preset_rank(presets: tuple[str, ...], made_from: set[str], includes: set[st
 
 def _included(spec_text: str | None) -> list[str]:
     """The presets or files a stored sweep definition names in its ``include`` list."""
-    include = _json_object(spec_text).get("include", [])
+    include = json_object(spec_text).get("include", [])
     return [name for name in include if isinstance(name, str)] if isinstance(include, list) else []
-
-
-def _json_object(text: str | None) -> dict:
-    try:
-        value = json.loads(text or "{}")
-    except ValueError:
-        return {}
-    return value if isinstance(value, dict) else {}
 
 
 # -- drawing ---------------------------------------------------------------------------------------

@@ -75,6 +75,10 @@ class Study:
         texts = sorted({describe_scale(self.scales.get(name, {})) for name in (sweeps or self.sweeps)})
         return "; ".join(texts) if texts else describe_scale({})
 
+    def scale_of(self, variants: Iterable) -> str:
+        """``scale_text`` of the sweeps the given variants (selection.Variant) come from."""
+        return self.scale_text([variant.sweep for variant in variants])
+
 
 def describe_scale(scale: dict) -> str:
     return ", ".join(f"{k}={v}" for k, v in sorted(scale.items())) or "full scale"
@@ -110,7 +114,7 @@ def load_study(engine: Engine, selection: Selection = Selection()) -> Study:
         raise ReportError(f"no finished runs for {selection.describe()} yet ({len(members)} settings "
                           "configured); run `aectl worker` and check `aectl status`")
     return Study(members, params, runs, _label_order(sweep_specs), tuple(sorted(sweep_specs)),
-                 {name: _json_object(scale) for name, (_, scale, _) in sweep_rows.items()},
+                 {name: json_object(scale) for name, (_, scale, _) in sweep_rows.items()},
                  {name: source for name, (_, _, source) in sweep_rows.items()})
 
 
@@ -213,7 +217,8 @@ def _runs(conn, selection: Selection) -> pd.DataFrame:
 
 
 # -- parsing ------------------------------------------------------------------------------------
-def _json_object(text: str | None) -> dict:
+def json_object(text: str | None) -> dict:
+    """A JSON object stored as text (a sweep's scale or spec); {} for anything else."""
     try:
         value = json.loads(text or "{}")
     except (TypeError, ValueError):

@@ -157,7 +157,7 @@ def best_params_table(study: Study, chosen: list[Variant], best: pd.DataFrame, s
                   "all_diverged": int(total["total_diverged"])}
         records.append({k: _plain(v) for k, v in record.items()})
     title = ("Best settings" + ("" if many_envs else f": {chosen[0].env}")
-             + ("" if many_sweeps else f" (sweep {chosen[0].sweep})") + f", at {study.scale_text(_sweeps(chosen))}")
+             + ("" if many_sweeps else f" (sweep {chosen[0].sweep})") + f", at {study.scale_of(chosen)}")
     return Table(title, columns, rows, records, text_columns=columns.index("Actor LR"))
 
 
@@ -263,12 +263,8 @@ def curves_table(study: Study, drawn: list[tuple[Variant, pd.Series, int]]) -> T
                   "score": row["score"], "se": row["se"], "runs": int(row["runs"]),
                   "planned_runs": int(row["planned"]), "diverged": int(row["diverged"]), "window": window}
         records.append({k: _plain(v) for k, v in record.items()})
-    scale = study.scale_text(_sweeps(v for v, _, _ in drawn))
+    scale = study.scale_of(v for v, _, _ in drawn)
     return Table(f"Learning curves: best setting of each variant, at {scale}", columns, rows, records, text_columns=3)
-
-
-def _sweeps(chosen) -> list[str]:
-    return sorted({variant.sweep for variant in chosen})
 
 
 # -- writers -------------------------------------------------------------------------------------

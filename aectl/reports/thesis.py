@@ -245,7 +245,7 @@ def compare_table(study: Study, chosen: list[Variant], best: pd.DataFrame) -> tu
     envs = list(dict.fromkeys(v.env for v, _, _ in entries))
     tables = ", ".join(f"Table {table_of(env)} ({env})" if table_of(env) else f"{env} (no table in the study)"
                        for env in envs)
-    scale = study.scale_text(sorted({v.sweep for v, _, _ in entries}))
+    scale = study.scale_of(v for v, _, _ in entries)
     title = f"Best settings beside the study's {tables}; ours at {scale}. {LEGEND}"
     compared = sum(counts.values())
     notes = [f"agreement over {compared} variants with a row in the study: {counts['exact']} exact, "
