@@ -106,7 +106,8 @@ class ActorCritic(Agent):
             next_q = self.critic_target(batch.next_obs, next_action)
             target = batch.rewards + self.params.gamma * batch.not_done * next_q
         loss = F.mse_loss(self.critic(batch.obs, batch.actions), target)
-        return descend(self.critic_optimizer, loss)
+        descend(self.critic_optimizer, loss)
+        return loss.item()
 
     def update_actor(self, obs: torch.Tensor) -> float:
         policy = self.actor(obs)
@@ -116,4 +117,5 @@ class ActorCritic(Agent):
         # The first sample is the action whose likelihood moves; all N form its baseline.
         log_prob = policy.log_prob(actions[:, :1])[:, 0]
         loss = -(advantage * log_prob).mean()
-        return descend(self.actor_optimizer, loss)
+        descend(self.actor_optimizer, loss)
+        return loss.item()

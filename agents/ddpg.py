@@ -107,7 +107,8 @@ class DDPG(Agent):
         with torch.no_grad():
             target = batch.rewards + self.params.gamma * batch.not_done * next_state_values(batch, self.target_value)
         loss = F.mse_loss(self.net.q(batch.obs, batch.actions), target)
-        return descend(self.critic_optimizer, loss)
+        descend(self.critic_optimizer, loss)
+        return loss.item()
 
     def target_value(self, next_obs: torch.Tensor) -> torch.Tensor:
         next_features = self.target.shared(next_obs)  # once, for both target branches
@@ -119,4 +120,5 @@ class DDPG(Agent):
         loss = -self.net.critic(features.detach(), self.net.policy(features)).mean()
         # The loss also reaches the critic's weights; their gradients are not wanted here, so
         # autograd computes only the actor's (the same numbers, less work).
-        return descend(self.actor_optimizer, loss, inputs=self.actor_params)
+        descend(self.actor_optimizer, loss, inputs=self.actor_params)
+        return loss.item()

@@ -114,7 +114,8 @@ class GreedyActorCritic(Agent):
             next_q = self.critic_target(batch.next_obs, next_action)
             target = batch.rewards + self.params.gamma * batch.not_done * next_q
         loss = F.mse_loss(self.critic(batch.obs, batch.actions), target)
-        return descend(self.critic_optimizer, loss)
+        descend(self.critic_optimizer, loss)
+        return loss.item()
 
     @torch.no_grad()
     def top_actions(self, obs: torch.Tensor) -> torch.Tensor:
@@ -124,9 +125,11 @@ class GreedyActorCritic(Agent):
 
     def update_actor(self, obs: torch.Tensor, elites: torch.Tensor) -> float:
         loss = -self.actor(obs).log_prob(elites).mean()
-        return descend(self.actor_optimizer, loss)
+        descend(self.actor_optimizer, loss)
+        return loss.item()
 
     def update_proposal(self, obs: torch.Tensor, elites: torch.Tensor) -> float:
         policy = self.proposal(obs)
         loss = -(policy.log_prob(elites).mean(1) + self.params.entropy_scale * gaussian_entropy(policy)).mean()
-        return descend(self.proposal_optimizer, loss)
+        descend(self.proposal_optimizer, loss)
+        return loss.item()

@@ -211,8 +211,8 @@ def adam(params, lr: float) -> torch.optim.Adam:
     return FusedAdam(params, lr)
 
 
-def descend(optimizer: torch.optim.Optimizer, loss: torch.Tensor, inputs=None) -> float:
-    """One step of ``optimizer`` down ``loss``; returns the loss.
+def descend(optimizer: torch.optim.Optimizer, loss: torch.Tensor, inputs=None) -> None:
+    """One step of ``optimizer`` down ``loss`` (callers read the loss themselves, if they need it).
 
     Only the optimiser's own gradients are cleared: every caller builds a loss that reaches no other
     optimiser's weights, or names the weights it trains in ``inputs`` (then gradients flow through
@@ -220,4 +220,3 @@ def descend(optimizer: torch.optim.Optimizer, loss: torch.Tensor, inputs=None) -
     optimizer.zero_grad(set_to_none=True)
     loss.backward(inputs=inputs)
     optimizer.step()
-    return loss.item()

@@ -144,7 +144,8 @@ class SoftQLearning(Agent):
                 next_v = torch.zeros_like(batch.rewards)
             target = p.reward_scale * batch.rewards + p.gamma * batch.not_done * next_v
         loss = 0.5 * F.mse_loss(self.q_value(self.q_net, batch.obs, batch.actions), target)
-        return descend(self.q_optimizer, loss)
+        descend(self.q_optimizer, loss)
+        return loss.item()
 
     def update_sampler(self, obs: torch.Tensor) -> float:
         particles = self.sample(obs, self.params.svgd_particles)
@@ -153,7 +154,8 @@ class SoftQLearning(Agent):
         direction = self.svgd_direction(obs, fixed, updated)
         # The sampler's gradient is -phi at each updated particle: descend -sum y_i . phi(y_i).
         loss = -(updated * direction).sum(-1).mean()
-        return descend(self.sampler_optimizer, loss)
+        descend(self.sampler_optimizer, loss)
+        return loss.item()
 
     def svgd_direction(self, obs: torch.Tensor, fixed: torch.Tensor, updated: torch.Tensor) -> torch.Tensor:
         """Stein variational direction phi at the updated particles [B, Ky, D], from the fixed ones."""
