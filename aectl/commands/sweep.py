@@ -47,7 +47,7 @@ def create(
                                  grid_stride=grid_stride, name=name)
         groups = plan.groups()
         if dry_run:
-            cost = _estimator()(plan) if estimate else None
+            cost = _estimates([plan])[0] if estimate else None
             print_table(["label", "agent", "env", "configs", "runs", "jobs", *(["core time"] if cost else [])],
                         [[g["label"], g["agent"], g["env"], g["configs"], g["runs"], g["jobs"],
                           *([hours_text(cost.by_group[(g["label"], g["agent"], g["env"])])] if cost else [])]
@@ -81,26 +81,21 @@ EstimateOption = Annotated[bool, typer.Option("--estimate/--no-estimate",
                                               help="estimate the cost from short runs timed on this machine")]
 
 
-def _estimator():
-    """Estimates from measurements cached for this machine; measuring the missing kinds says so once."""
+def _estimates(plans: list) -> list:
+    """Each plan's estimate from this machine's cached timings, timing the kinds not yet cached
+    (and saying so, once) and writing the cache back once."""
     import sys
 
     from aectl import costs
 
     cache = costs.CostCache()
-    told = []
-
-    def estimate(plan):
-        missing = cache.missing(plan.configs.values())
-        if missing and not told:
-            print(f"timing short runs of the kinds of run not yet measured on this machine (cached in "
-                  f"{cache.path}) ...", file=sys.stderr)
-            told.append(True)
-        try:
-            return costs.estimate(plan, cache)
-        finally:
-            cache.save()
-    return estimate
+    if cache.missing(config for plan in plans for config in plan.configs.values()):
+        print(f"timing short runs of the kinds of run not yet measured on this machine (cached in "
+              f"{cache.path}) ...", file=sys.stderr)
+    try:
+        return [costs.estimate(plan, cache) for plan in plans]
+    finally:
+        cache.save()
 
 
 @sweep_app.command("list")
@@ -121,17 +116,15 @@ def list_(
 
     with user_errors():
         if presets:
-            estimator = _estimator() if estimate else None
+            names = sweeps.preset_names()
+            plans = [sweeps.plan_sweep(sweeps.load_sweep(name)) for name in names]
+            estimates = _estimates(plans) if estimate else [None] * len(plans)
             rows = []
-            for preset in sweeps.preset_names():
-                plan = sweeps.plan_sweep(sweeps.load_sweep(preset))
-                cost = []
-                if estimator is not None:
-                    found = estimator(plan)
-                    cost = [hours_text(found.core_seconds), hours_text(found.wall_seconds(procs))]
-                rows.append([preset, len(plan.spec.experiments), len(plan.configs), len(plan.job_keys()),
+            for name, plan, found in zip(names, plans, estimates):
+                cost = [hours_text(found.core_seconds), hours_text(found.wall_seconds(procs))] if found else []
+                rows.append([name, len(plan.spec.experiments), len(plan.configs), len(plan.job_keys()),
                              *cost, plan.spec.description])
-            cost_headers = [] if estimator is None else ["core time", f"wall time ({procs} procs)"]
+            cost_headers = ["core time", f"wall time ({procs} procs)"] if estimate else []
             print_table(["preset", "experiments", "configs", "jobs", *cost_headers, "description"], rows)
             return
         rows = [[s["name"], s["configs"], s["jobs"], s["pending"], s["running"], s["done"], s["failed"],
