@@ -11,11 +11,12 @@ from __future__ import annotations
 import dataclasses
 import functools
 import hashlib
+import itertools
 import json
 from typing import Any
 
 from agents.base import IncompatibleEnvironment
-from agents.params import ParamError, parse_params
+from agents.params import ParamError, evaluation_choices, parse_params
 from agents.registry import UnknownAgent, get_agent
 from envs.factory import UnknownEnvironment, make_env, resolve
 
@@ -100,3 +101,26 @@ class RunConfig:
 
     def agent_params(self):
         return parse_params(get_agent(self.agent).Params, self.params, owner=self.agent)
+
+    def training_key(self) -> str:
+        """Canonical JSON of what decides training: the configuration without its evaluation-only
+        parameters. Configurations with the same key can share one training (evaluation_variants)."""
+        evaluation_only = evaluation_choices(get_agent(self.agent).Params)
+        params = {name: value for name, value in self.params.items() if name not in evaluation_only}
+        return json.dumps({**self.to_dict(), "params": params}, sort_keys=True, separators=(",", ":"))
+
+    def evaluation_variants(self) -> list["RunConfig"]:
+        """The other configurations that train exactly as this one and differ only in how they
+        evaluate (evaluation-only parameters, such as eval_action); a run can train once for all.
+
+        Built from this configuration's stored form (no defaults re-filled), so the ids match the
+        configurations a sweep made with the same code.
+        """
+        choices = evaluation_choices(get_agent(self.agent).Params)
+        names = [name for name in choices if name in self.params]
+        variants = []
+        for values in itertools.product(*(choices[name] for name in names)):
+            params = {**self.params, **dict(zip(names, values))}
+            if params != self.params:
+                variants.append(dataclasses.replace(self, params=params))
+        return variants

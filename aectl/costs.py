@@ -42,9 +42,15 @@ class RunCost:
     step_s: float            # one training step with its update
     evaluation_s: float      # one evaluation (all its episodes)
 
-    def run_seconds(self, protocol: dict) -> float:
+    def training_seconds(self, protocol: dict) -> float:
+        return protocol["train_steps"] * self.step_s
+
+    def evaluation_seconds(self, protocol: dict) -> float:
         evaluations = protocol["train_steps"] // protocol["eval_every"] + 1   # step 0 included
-        return protocol["train_steps"] * self.step_s + evaluations * self.evaluation_s
+        return evaluations * self.evaluation_s
+
+    def run_seconds(self, protocol: dict) -> float:
+        return self.training_seconds(protocol) + self.evaluation_seconds(protocol)
 
 
 def cost_kind(config: RunConfig) -> str:
@@ -196,15 +202,23 @@ def estimate(plan, cache: CostCache) -> Estimate:
     """Core-seconds of every job of ``plan`` (a sweeps.SweepPlan), measuring the kinds not yet cached.
 
     A configuration that two labels share (a variant two figures draw) runs once: each label's
-    group counts it, the total counts it once, with the most runs any label asks of it."""
+    group counts it, the total counts it once, with the most runs any label asks of it. Likewise
+    configurations that differ only in how they evaluate (sample vs mean action) train once, as a
+    worker runs them (aectl.runner.run_together): the total counts their training once and each
+    one's evaluations."""
     by_group: dict[tuple[str, str, str], float] = {}
-    per_config: dict[str, float] = {}
+    training: dict[str, float] = {}     # training key -> seconds of its training, most runs asked
+    evaluation: dict[str, float] = {}   # config id -> seconds of its evaluations
     for member in plan.members:
-        seconds = member.runs * cache.get(member.config).run_seconds(member.config.protocol)
+        cost, protocol = cache.get(member.config), member.config.protocol
+        trained = member.runs * cost.training_seconds(protocol)
+        evaluated = member.runs * cost.evaluation_seconds(protocol)
         key = (member.label, member.config.agent, member.config.env)
-        by_group[key] = by_group.get(key, 0.0) + seconds
-        per_config[member.config_id] = max(per_config.get(member.config_id, 0.0), seconds)
-    return Estimate(sum(per_config.values()), by_group)
+        by_group[key] = by_group.get(key, 0.0) + trained + evaluated
+        training_key = member.config.training_key()
+        training[training_key] = max(training.get(training_key, 0.0), trained)
+        evaluation[member.config_id] = max(evaluation.get(member.config_id, 0.0), evaluated)
+    return Estimate(sum(training.values()) + sum(evaluation.values()), by_group)
 
 
 def hours_text(seconds: float) -> str:

@@ -8,6 +8,7 @@ A job moves  pending -> running -> done | failed,  and back to pending when its 
                SQLite runs it inside BEGIN IMMEDIATE (the write lock is held from the start, so two
                processes can never pick the same row); PostgreSQL locks the chosen row with
                FOR UPDATE SKIP LOCKED, so concurrent claimers skip each other's rows instead of waiting.
+               claim_variants then takes the pending jobs that one training can serve with it.
     heartbeat  renews the lease; False when the job is no longer ours
     finish     fenced: accepted only while the job is running under the same worker AND attempt that
                claimed it; the result, its evaluation curve and state='done' go in one transaction
@@ -117,6 +118,35 @@ def claim(engine: Engine, worker_id: str, lease_s: float = DEFAULT_LEASE_S,
                 return None
         time.sleep(0.01 * (attempt + 1))
     return None
+
+
+def claim_variants(engine: Engine, job: ClaimedJob, config_ids: Iterable[str],
+                   lease_s: float = DEFAULT_LEASE_S, sweep: str | None = None) -> list[ClaimedJob]:
+    """Also take the pending jobs of ``config_ids`` at ``job``'s seed, for ``job``'s worker.
+
+    These are the configurations that differ from ``job``'s only in how they evaluate: one training
+    serves them all (aectl.runner.run_together). Each is claimed as ``claim`` claims (an attempt
+    counted, a lease, its own fence); jobs not pending (done, or running elsewhere) are left alone,
+    so a variant is never run twice at once and a missing one only means a separate run later.
+    """
+    ids = list(config_ids)
+    if not ids:
+        return []
+    wanted = and_(jobs.c.config_id.in_(ids), jobs.c.seed == job.seed, jobs.c.state == "pending")
+    if sweep is not None:
+        wanted = and_(wanted, in_sweep(jobs, sweep))
+    # The state test is repeated under the row lock, so on PostgreSQL a job another worker claims
+    # at the same moment is skipped, not taken twice; SQLite holds the write lock from BEGIN.
+    statement = (update(jobs).where(wanted)
+                 .values(state="running", worker=job.worker, attempts=jobs.c.attempts + 1,
+                         lease_expires=db_now() + float(lease_s), started_at=db_now(), finished_at=None)
+                 .returning(jobs.c.id, jobs.c.config_id, jobs.c.seed, jobs.c.attempts))
+    with write_transaction(engine) as conn:
+        rows = sorted(conn.execute(statement).all(), key=lambda row: ids.index(row.config_id))
+        specs = dict(conn.execute(select(Config.id, Config.spec)
+                                  .where(Config.id.in_([row.config_id for row in rows]))).all())
+    return [ClaimedJob(row.id, row.config_id, row.seed, row.attempts, job.worker, specs[row.config_id])
+            for row in rows]
 
 
 def reclaim_expired(engine: Engine, max_attempts: int = DEFAULT_MAX_ATTEMPTS) -> tuple[int, int]:

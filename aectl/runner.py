@@ -26,7 +26,7 @@ import logging
 import math
 import platform
 import time
-from typing import Callable, Protocol
+from typing import Callable, Protocol, Sequence
 
 import numpy as np
 import torch
@@ -35,6 +35,7 @@ from gymnasium.utils import seeding
 from aectl.checkpoint import CheckpointMismatch, env_state, generator_state, load_env_state
 from aectl.config import RunConfig
 from agents.base import Agent
+from agents.params import AgentParams
 from agents.registry import get_agent
 from agents.replay import ReplayBuffer
 from envs.bimodal import BimodalEnv, bimodal_reward
@@ -42,8 +43,8 @@ from envs.factory import BIMODAL_ID, make_env
 from envs.vector_pendulum import PENDULUM_ID, VectorPendulum
 
 # Independent random streams derived from one run seed.
-AGENT_STREAM, REPLAY_STREAM, EVAL_STREAM = 1, 2, 3
-CHECKPOINT_FORMAT = 1
+AGENT_STREAM, REPLAY_STREAM, EVAL_STREAM, EVAL_ACTION_STREAM = 1, 2, 3, 4
+CHECKPOINT_FORMAT = 2
 
 log = logging.getLogger(__name__)
 
@@ -120,6 +121,12 @@ class Evaluator:
     bandit, one deterministic step whose return is the reward of the greedy action, and
     Pendulum-v1 with its default settings (envs/vector_pendulum.py). Checkpoints store the same
     state whichever way the episodes run.
+
+    An agent evaluated by sampling its policy draws from torch's generator. The evaluator keeps a
+    generator state of its own for that and swaps it in for each evaluation, so that how a run
+    evaluates never moves the random numbers its training draws: a run evaluated by its policy's
+    mean and one evaluated by sampling train identically, which is what lets one training serve
+    both (``Run`` with variants).
     """
 
     def __init__(self, config: RunConfig, seed: int):
@@ -127,21 +134,31 @@ class Evaluator:
         seeds = np.random.SeedSequence([seed, EVAL_STREAM]).generate_state(n)
         self.seeds: list[int | None] = [int(s) for s in seeds]  # used at the first reset only
         self.episodes = evaluation_episodes(config, n)
+        action_seed = int(np.random.SeedSequence([seed, EVAL_ACTION_STREAM]).generate_state(1)[0])
+        self.action_rng = torch.Generator().manual_seed(action_seed).get_state()
 
     def __call__(self, agent: Agent) -> tuple[float, float]:
         seeds, self.seeds = self.seeds, [None] * len(self.seeds)
-        returns = self.episodes.run(agent.greedy, seeds)
+        training_rng = torch.get_rng_state()
+        torch.set_rng_state(self.action_rng)
+        try:
+            returns = self.episodes.run(agent.greedy, seeds)
+        finally:
+            self.action_rng = torch.get_rng_state()
+            torch.set_rng_state(training_rng)
         if not _finite(returns):
             raise Diverged("non-finite evaluation return")
         return float(returns.mean()), float(returns.std())
 
     def state_dict(self) -> dict:
         # Every evaluation starts with a reset, so the episodes' generators are all that carries over.
-        return {"seeds": list(self.seeds), "rngs": self.episodes.generator_states()}
+        return {"seeds": list(self.seeds), "rngs": self.episodes.generator_states(),
+                "action_rng": self.action_rng.numpy().tobytes()}
 
     def load_state_dict(self, state: dict) -> None:
         self.seeds = list(state["seeds"])
         self.episodes.load_generator_states(state["rngs"])
+        self.action_rng = torch.frombuffer(bytearray(state["action_rng"]), dtype=torch.uint8)
 
     def close(self) -> None:
         self.episodes.close()
@@ -270,28 +287,51 @@ class Checkpoint(Protocol):
     def due(self) -> bool: ...  # the interval policy: is a periodic save due now?
 
 
+@dataclasses.dataclass
+class Evaluated:
+    """One configuration's share of a run: its parameters, its evaluator and its result."""
+
+    config: RunConfig
+    params: AgentParams
+    evaluate: Evaluator
+    result: RunResult
+
+
 class Run:
-    """One run between two steps: environment, agent, replay buffer, evaluator and partial result.
+    """One run between two steps: environment, agent, replay buffer, evaluators and partial results.
 
     ``train`` drives it to the end; ``state_dict`` / ``load_state_dict`` capture and restore it
     whole, so that training can stop after any step and go on later, in another process.
+
+    ``variants``: configurations that differ from ``config`` only in evaluation-only parameters
+    (``config.evaluation_variants()``). The run trains once, as ``config`` does, and evaluates every
+    configuration its own way, each with its own evaluator; each gets the result a run of its own
+    would give, bit for bit, because training never depends on how a run evaluates (Evaluator).
+    A variant whose evaluation diverges stops there, as its own run would; training goes on for
+    the others.
     """
 
     def __init__(self, config: RunConfig, seed: int,
-                 on_progress: Callable[[int, int], None] | None = None):
+                 on_progress: Callable[[int, int], None] | None = None,
+                 variants: Sequence[RunConfig] = ()):
         self.clock_start = time.perf_counter()
         self.config, self.seed, self.on_progress = config, seed, on_progress
         self.protocol = proto = config.protocol
+        allowed = config.evaluation_variants()
+        for variant in variants:
+            if variant not in allowed:
+                raise ValueError(f"config {variant.config_id} does not train as {config.config_id} does")
         # The order of construction fixes what the seeded torch generator produces: keep it.
         torch.manual_seed(seed)
         agent_cls = get_agent(config.agent)
         self.env = make_env(config.env, seed=seed, env_id=config.env_id, **config.env_kwargs)
-        self.evaluate = Evaluator(config, seed)
+        self.members = [Evaluated(c, c.agent_params(), Evaluator(c, seed),
+                                  RunResult([], [], [], [], [], diverged=False, steps=0, wall_time=0.0))
+                        for c in (config, *variants)]
         self.agent: Agent = agent_cls(self.env.observation_space, self.env.action_space,
-                                      config.agent_params(), np.random.default_rng([seed, AGENT_STREAM]))
+                                      self.members[0].params, np.random.default_rng([seed, AGENT_STREAM]))
         self.buffer = ReplayBuffer(min(proto["buffer_size"], proto["train_steps"]), self.agent.obs_dim,
                                    self.agent.action_dim, np.random.default_rng([seed, REPLAY_STREAM]))
-        self.result = RunResult([], [], [], [], [], diverged=False, steps=0, wall_time=0.0)
         self.started = False           # the step-0 evaluation and first reset are done
         self.t = 0                     # training steps taken
         self.obs: np.ndarray | None = None
@@ -299,18 +339,41 @@ class Run:
         self.earlier_wall_time = 0.0   # seconds spent before the last resume
 
     @property
+    def result(self) -> RunResult:
+        """The result of ``config`` (``results`` holds every variant's)."""
+        return self.members[0].result
+
+    @property
+    def evaluate(self) -> Evaluator:
+        return self.members[0].evaluate
+
+    @property
+    def results(self) -> list[RunResult]:
+        return [member.result for member in self.members]
+
+    def live(self) -> list[Evaluated]:
+        """The configurations whose run is still going (not diverged)."""
+        return [member for member in self.members if not member.result.diverged]
+
+    @property
     def finished(self) -> bool:
-        return self.result.diverged or self.t >= self.protocol["train_steps"]
+        return not self.live() or self.t >= self.protocol["train_steps"]
 
     def wall_time(self) -> float:
         return self.earlier_wall_time + time.perf_counter() - self.clock_start
 
     # -- the protocol ----------------------------------------------------------------------------
     def record_evaluation(self, step: int) -> None:
-        mean, std = self.evaluate(self.agent)
-        self.result.eval_steps.append(step)
-        self.result.eval_means.append(mean)
-        self.result.eval_stds.append(std)
+        for member in self.live():
+            try:
+                with self.agent.evaluating_as(member.params):
+                    mean, std = member.evaluate(self.agent)
+            except Diverged:
+                member.result.diverged = True
+                continue
+            member.result.eval_steps.append(step)
+            member.result.eval_means.append(mean)
+            member.result.eval_stds.append(std)
         if self.on_progress:
             self.on_progress(step, self.protocol["train_steps"])
 
@@ -325,14 +388,16 @@ class Run:
 
     def step(self) -> None:
         """Training step t + 1: act, store, update, handle the episode's end, evaluate on schedule."""
-        proto, result, buffer, agent = self.protocol, self.result, self.buffer, self.agent
+        proto, buffer, agent = self.protocol, self.buffer, self.agent
         t = self.t + 1
         action = agent.act(self.obs)
         if not _finite(action):
             raise Diverged("non-finite action")
         next_obs, reward, terminated, truncated, _ = self.env.step(action)
         buffer.add(self.obs, action, reward, next_obs, terminated)
-        self.t = result.steps = t
+        self.t = t
+        for member in self.live():
+            member.result.steps = t
         self.episode_return += float(reward)
         self.episode_length += 1
         if len(buffer) > proto["batch_size"]:
@@ -343,8 +408,9 @@ class Run:
         if terminated or truncated:
             if not math.isfinite(self.episode_return):
                 raise Diverged("non-finite episode return")
-            result.episode_returns.append(self.episode_return)
-            result.episode_lengths.append(self.episode_length)
+            for member in self.live():
+                member.result.episode_returns.append(self.episode_return)
+                member.result.episode_lengths.append(self.episode_length)
             self.episode_return, self.episode_length = 0.0, 0
             self.obs, _ = self.env.reset()
             agent.start_episode()
@@ -355,8 +421,9 @@ class Run:
 
     def train(self, should_stop: Callable[[], bool] | None = None,
               checkpoint: Checkpoint | None = None) -> RunResult:
-        """Run to the end; ``should_stop`` is polled before every step (then the state is saved to
-        ``checkpoint``, if given, and RunInterrupted raised), ``checkpoint.due()`` after every step."""
+        """Run to the end and return ``config``'s result (``results``: every variant's);
+        ``should_stop`` is polled before every step (then the state is saved to ``checkpoint``, if
+        given, and RunInterrupted raised), ``checkpoint.due()`` after every step."""
         try:
             if not self.started:
                 self.begin()
@@ -369,37 +436,46 @@ class Run:
                 if checkpoint is not None and not self.finished and checkpoint.due():
                     checkpoint.save(self.state_dict())
         except Diverged:
-            self.result.diverged = True
+            self.diverge()
         except (RuntimeError, ValueError):
             # Non-finite weights can make an operation fail before any loss turns NaN (a mixture
             # whose weights are NaN cannot be sampled): that is divergence too, anything else is a bug.
             if self.agent.parameters_finite():
                 raise
-            self.result.diverged = True
-        self.result.wall_time = self.wall_time()
+            self.diverge()
+        # Shared training: each configuration is charged its share of the time, so that a sweep's
+        # wall times still add up to the time its workers spent.
+        wall_time = self.wall_time() / len(self.members)
+        for member in self.members:
+            member.result.wall_time = wall_time
         return self.result
+
+    def diverge(self) -> None:
+        """Training diverged: every configuration still running ends here."""
+        for member in self.live():
+            member.result.diverged = True
 
     # -- checkpoints -----------------------------------------------------------------------------
     def state_dict(self) -> dict:
         """Everything that decides the rest of the run, between two steps."""
         if not self.started:
             raise RuntimeError("a run has no state to save before its first evaluation")
-        result = dataclasses.asdict(self.result)
-        result["wall_time"] = self.wall_time()
+        wall_time = self.wall_time()
+        results = [{**dataclasses.asdict(member.result), "wall_time": wall_time} for member in self.members]
         return {
             "format": CHECKPOINT_FORMAT,
-            "config_id": self.config.config_id,
+            "config_ids": [member.config.config_id for member in self.members],
             "seed": self.seed,
             "t": self.t,
             "obs": np.array(self.obs, copy=True),
             "episode_return": self.episode_return,
             "episode_length": self.episode_length,
-            "result": result,
+            "results": results,
             "agent": self.agent.state_dict(),
             "buffer": self.buffer.state_dict(),
             "torch_rng": torch.get_rng_state(),
             "env": env_state(self.env),
-            "evaluator": self.evaluate.state_dict(),
+            "evaluators": [member.evaluate.state_dict() for member in self.members],
             # Not used to resume; a resumed run is bitwise the same only with the same build.
             "provenance": {"host": platform.node(), "torch": torch.__version__, "numpy": np.__version__,
                            "saved_at": time.time()},
@@ -409,28 +485,31 @@ class Run:
         """Continue from ``state``; raises CheckpointMismatch if it belongs to another run."""
         if state.get("format") != CHECKPOINT_FORMAT:
             raise CheckpointMismatch(f"checkpoint format {state.get('format')!r}, expected {CHECKPOINT_FORMAT}")
-        if (state["config_id"], state["seed"]) != (self.config.config_id, self.seed):
-            raise CheckpointMismatch(f"checkpoint of config {state['config_id']} seed {state['seed']}, "
-                                     f"not config {self.config.config_id} seed {self.seed}")
+        ids = [member.config.config_id for member in self.members]
+        if (state["config_ids"], state["seed"]) != (ids, self.seed):
+            raise CheckpointMismatch(f"checkpoint of config {', '.join(state['config_ids'])} seed "
+                                     f"{state['seed']}, not config {', '.join(ids)} seed {self.seed}")
         self.agent.load_state_dict(state["agent"])
         self.buffer.load_state_dict(state["buffer"])
         load_env_state(self.env, state["env"])
-        self.evaluate.load_state_dict(state["evaluator"])
+        for member, evaluator, result in zip(self.members, state["evaluators"], state["results"]):
+            member.evaluate.load_state_dict(evaluator)
+            result = {key: list(value) if isinstance(value, list) else value  # not the caller's lists
+                      for key, value in result.items()}
+            member.result = RunResult(**result)
+            member.result.resumed_at.append(state["t"])
+        self.earlier_wall_time = state["results"][0]["wall_time"]
         self.t = state["t"]
         self.obs = np.array(state["obs"], copy=True)
         self.episode_return, self.episode_length = state["episode_return"], state["episode_length"]
-        result = {key: list(value) if isinstance(value, list) else value  # not the caller's lists
-                  for key, value in state["result"].items()}
-        self.earlier_wall_time = result["wall_time"]
-        self.result = RunResult(**result)
-        self.result.resumed_at.append(self.t)
         self.started = True
         self.clock_start = time.perf_counter()
         torch.set_rng_state(state["torch_rng"])  # last: nothing after it may draw from torch
 
     def close(self) -> None:
         self.env.close()
-        self.evaluate.close()
+        for member in self.members:
+            member.evaluate.close()
 
     def __enter__(self) -> "Run":
         return self
@@ -449,8 +528,19 @@ def run(config: RunConfig, seed: int, *, should_stop: Callable[[], bool] | None 
     checkpoint of another run, or one that cannot be restored, is ignored (logged) and the run
     starts from step 0: always correct, only slower.
     """
+    return run_together([config], seed, should_stop=should_stop, on_progress=on_progress,
+                        checkpoint=checkpoint)[0]
+
+
+def run_together(configs: Sequence[RunConfig], seed: int, *,
+                 should_stop: Callable[[], bool] | None = None,
+                 on_progress: Callable[[int, int], None] | None = None,
+                 checkpoint: Checkpoint | None = None) -> list[RunResult]:
+    """``run`` for configurations that differ only in how they evaluate: one training, each
+    configuration's own result, in order (the same results as separate runs, see ``Run``)."""
+    first, *variants = configs
     state = checkpoint.load() if checkpoint is not None else None
-    this_run = Run(config, seed, on_progress)
+    this_run = Run(first, seed, on_progress, variants)
     if state is not None:
         try:
             this_run.load_state_dict(state)
@@ -458,6 +548,7 @@ def run(config: RunConfig, seed: int, *, should_stop: Callable[[], bool] | None 
             reason = error if isinstance(error, CheckpointMismatch) else f"{type(error).__name__}: {error}"
             log.warning("ignoring checkpoint: %s; starting from step 0", reason)
             this_run.close()  # it may be half-restored: build it afresh
-            this_run = Run(config, seed, on_progress)
+            this_run = Run(first, seed, on_progress, variants)
     with this_run:
-        return this_run.train(should_stop, checkpoint)
+        this_run.train(should_stop, checkpoint)
+        return this_run.results

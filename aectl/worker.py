@@ -1,9 +1,10 @@
 """The worker: claim a job, run it, record it, repeat, in one or many processes.
 
     loop (one per process):
-        reclaim expired leases; claim a job
-        run it (aectl.runner.run) while a heartbeat thread renews the lease; the run resumes from
-        the job's checkpoint if it has one, and saves one every --checkpoint-every seconds
+        reclaim expired leases; claim a job, and the pending jobs that differ from it only in how
+        they evaluate (sample vs mean action): one training serves them all, each with its result
+        run it (aectl.runner.run_together) while a heartbeat thread renews the leases; the run
+        resumes from the job's checkpoint if it has one, and saves one every --checkpoint-every seconds
         finished (diverged or not)   -> queue.finish: result, curve and 'done' in one transaction;
                                         then the checkpoint file is removed
         the run raised               -> queue.fail_job with the traceback, checkpoint removed;
@@ -55,6 +56,7 @@ class WorkerOptions:
     max_attempts: int = queue.DEFAULT_MAX_ATTEMPTS
     poll_s: float = 5.0                # how often --wait looks for new work
     checkpoint_every_s: float | None = DEFAULT_INTERVAL_S  # 0 or None: no checkpoints at all
+    share_training: bool = True        # claim a job's evaluation variants with it and train once
 
 
 OUTCOMES = ("done", "failed", "released", "lost")
@@ -90,9 +92,11 @@ def new_worker_id() -> str:
 _VERSIONS: dict | None = None
 
 
-def provenance(worker_id: str, job: queue.ClaimedJob, resumed_at: list[int] | None = None) -> dict:
-    """Where and with what a result was produced: versions, host, process, Slurm ids, and the steps
-    the run was resumed from (empty for a run in one piece)."""
+def provenance(worker_id: str, job: queue.ClaimedJob, resumed_at: list[int] | None = None,
+               trained_with: list[int] | None = None) -> dict:
+    """Where and with what a result was produced: versions, host, process, Slurm ids, the steps
+    the run was resumed from (empty for a run in one piece) and the jobs whose results came from
+    the same training (empty for a run of its own)."""
     global _VERSIONS
     if _VERSIONS is None:
         import platform
@@ -108,7 +112,8 @@ def provenance(worker_id: str, job: queue.ClaimedJob, resumed_at: list[int] | No
                 _VERSIONS[package] = None
     slurm = {name.lower(): os.environ[name] for name in SLURM_VARIABLES if os.environ.get(name)}
     return {**_VERSIONS, "hostname": socket.gethostname(), "pid": os.getpid(), "worker": worker_id,
-            "attempt": job.attempts, "resumed_at": list(resumed_at or []), **slurm}
+            "attempt": job.attempts, "resumed_at": list(resumed_at or []),
+            "trained_with": list(trained_with or []), **slurm}
 
 
 # -- stopping ------------------------------------------------------------------------------------
@@ -170,22 +175,25 @@ class JobSlots:
 
 # -- running one job -----------------------------------------------------------------------------
 class Heartbeat(threading.Thread):
-    """Renews the lease every third of its length; sets ``lost`` when the job is no longer ours."""
+    """Renews the leases of the jobs one run serves every third of their length; sets ``lost``
+    when the first of them (the one the run trains as) is no longer ours."""
 
-    def __init__(self, engine, job: queue.ClaimedJob, lease_s: float):
-        super().__init__(daemon=True, name=f"heartbeat-{job.id}")
-        self.engine, self.job, self.lease_s = engine, job, lease_s
+    def __init__(self, engine, jobs: list[queue.ClaimedJob], lease_s: float):
+        super().__init__(daemon=True, name=f"heartbeat-{jobs[0].id}")
+        self.engine, self.jobs, self.lease_s = engine, jobs, lease_s
         self.lost = threading.Event()
         self.done = threading.Event()
 
     def run(self) -> None:
         while not self.done.wait(max(self.lease_s / 3.0, 0.05)):
-            try:
-                if not queue.heartbeat(self.engine, self.job, self.lease_s):
-                    self.lost.set()
-                    return
-            except Exception as error:  # a database hiccup: try again at the next beat
-                print(f"aectl worker: heartbeat for job {self.job.id} failed: {error}", file=sys.stderr)
+            for job in self.jobs:
+                try:
+                    # A variant that is no longer ours is fenced out when its result is written.
+                    if not queue.heartbeat(self.engine, job, self.lease_s) and job is self.jobs[0]:
+                        self.lost.set()
+                        return
+                except Exception as error:  # a database hiccup: try again at the next beat
+                    print(f"aectl worker: heartbeat for job {job.id} failed: {error}", file=sys.stderr)
 
     def stop(self) -> None:
         self.done.set()
@@ -230,48 +238,71 @@ class WorkerCheckpoint:
             self.log(f"{self.where}: could not save its checkpoint ({type(error).__name__}: {error})")
 
 
-def run_job(engine, job: queue.ClaimedJob, worker_id: str, options: WorkerOptions,
+def run_job(engine, jobs: list[queue.ClaimedJob], worker_id: str, options: WorkerOptions,
             should_stop: Callable[[], bool], log: Callable[[str], None],
-            store: CheckpointStore | None = None) -> str:
-    """Run one claimed job to an outcome: 'done', 'failed', 'released' or 'lost'.
+            store: CheckpointStore | None = None) -> list[str]:
+    """Run claimed jobs to their outcomes: 'done', 'failed', 'released' or 'lost', one per job.
 
-    With a ``store`` (and --checkpoint-every not 0) the run resumes from the job's checkpoint and
-    saves one periodically and when stopped. The file is removed once the job is done or failed
-    under this claim; a released job keeps it; a lost job's file belongs to the new owner.
+    ``jobs`` is one job, or one job and its evaluation variants (``claim_variants``): one training
+    serves them all (aectl.runner.run_together), and each gets its own result. With a ``store``
+    (and --checkpoint-every not 0) the run resumes from the first job's checkpoint and saves one
+    periodically and when stopped. The file is removed once the jobs are done or failed under this
+    claim; released jobs keep it; a lost job's file belongs to the new owner.
     """
-    from aectl.runner import RunInterrupted, run
+    from aectl.runner import RunInterrupted, run_together
 
-    heartbeat = Heartbeat(engine, job, options.lease_s)
+    first = jobs[0]
+    heartbeat = Heartbeat(engine, jobs, options.lease_s)
     heartbeat.start()
-    where = f"job {job.id} (config {job.config_id}, seed {job.seed}, attempt {job.attempts})"
+    where = f"job {first.id} (config {first.config_id}, seed {first.seed}, attempt {first.attempts})"
+    if len(jobs) > 1:
+        where += f" with {', '.join(f'job {job.id}' for job in jobs[1:])}"
     checkpoint = None
     if store is not None and options.checkpoint_every_s:
         # may_save: once the lease is lost, another worker may be writing this job's file.
-        checkpoint = WorkerCheckpoint(store.job(job.id, every_s=options.checkpoint_every_s,
+        checkpoint = WorkerCheckpoint(store.job(first.id, every_s=options.checkpoint_every_s,
                                                 may_save=lambda: not heartbeat.lost.is_set()), log, where)
     try:
-        config = config_of(job)
-        result = run(config, job.seed, should_stop=lambda: should_stop() or heartbeat.lost.is_set(),
-                     checkpoint=checkpoint)
+        configs = [config_of(job) for job in jobs]
+        results = run_together(configs, first.seed, checkpoint=checkpoint,
+                               should_stop=lambda: should_stop() or heartbeat.lost.is_set())
     except RunInterrupted as stopped:
         heartbeat.stop()
         if heartbeat.lost.is_set():
+            for job in jobs[1:]:
+                queue.release(engine, job)
             log(f"{where}: lease lost, run dropped")
-            return "lost"
-        queue.release(engine, job)
+            return ["lost"] + ["released"] * (len(jobs) - 1)
+        for job in jobs:
+            queue.release(engine, job)
         saved = checkpoint is not None and not checkpoint.last_save_failed
         log(f"{where}: released ({stopped}{'; checkpoint saved' if saved else ''})")
-        return "released"
+        return ["released"] * len(jobs)
     except Exception as error:
         heartbeat.stop()
         message = f"{type(error).__name__}: {error}"
-        if queue.fail_job(engine, job, message, traceback.format_exc()) and store is not None:
-            store.remove(job.id)
+        outcomes = []
+        for job in jobs:
+            failed = queue.fail_job(engine, job, message, traceback.format_exc())
+            if failed and store is not None:
+                store.remove(job.id)
+            outcomes.append("failed")
         log(f"{where}: FAILED {message}")
-        return "failed"
+        return outcomes
     heartbeat.stop()
+    outcomes = []
+    for job, config, result in zip(jobs, configs, results):
+        outcomes.append(record(engine, job, config, result, worker_id, log, store,
+                               trained_with=[other.id for other in jobs if other is not job]))
+    return outcomes
+
+
+def record(engine, job: queue.ClaimedJob, config, result, worker_id: str, log: Callable[[str], None],
+           store: CheckpointStore | None, trained_with: list[int]) -> str:
+    """Write one finished job's result ('done'), or report that its claim was lost ('lost')."""
+    where = f"job {job.id} (config {job.config_id}, seed {job.seed}, attempt {job.attempts})"
     resumed_at = getattr(result, "resumed_at", [])
-    if not queue.finish(engine, job, result, provenance(worker_id, job, resumed_at)):
+    if not queue.finish(engine, job, result, provenance(worker_id, job, resumed_at, trained_with)):
         log(f"{where}: finished but its lease was lost; result discarded")
         return "lost"
     if store is not None:
@@ -279,8 +310,30 @@ def run_job(engine, job: queue.ClaimedJob, worker_id: str, options: WorkerOption
     label = f"{config.agent} on {config.env}"
     state = "diverged" if result.diverged else f"score {result.score:.4g}"
     resumed = f", resumed from step {', '.join(map(str, resumed_at))}" if resumed_at else ""
-    log(f"{where}: done, {label}, {state}, {result.wall_time:.1f} s{resumed}")
+    shared = f", trained with job {', '.join(map(str, trained_with))}" if trained_with else ""
+    log(f"{where}: done, {label}, {state}, {result.wall_time:.1f} s{resumed}{shared}")
     return "done"
+
+
+def claim_with_variants(engine, job: queue.ClaimedJob, options: WorkerOptions,
+                        slots: "JobSlots") -> list[queue.ClaimedJob]:
+    """``job`` and the pending jobs that differ from it only in how they evaluate, which one
+    training serves (none with --no-shared-training, or beyond --max-jobs)."""
+    if not options.share_training:
+        return [job]
+    try:
+        variants = config_of(job).evaluation_variants()
+    except Exception:  # a config this code cannot read: run_job records the failure
+        return [job]
+    claimed = queue.claim_variants(engine, job, [variant.config_id for variant in variants],
+                                   options.lease_s, options.sweep)
+    jobs = [job]
+    for variant in claimed:
+        if slots.take():
+            jobs.append(variant)
+        else:
+            queue.release(engine, variant)
+    return jobs
 
 
 def work_loop(options: WorkerOptions, stop: StopRequest, slots: JobSlots, tally: Tally,
@@ -304,8 +357,9 @@ def work_loop(options: WorkerOptions, stop: StopRequest, slots: JobSlots, tally:
                     break
                 _sleep_unless(should_stop, options.poll_s)
                 continue
-            outcome = run_job(engine, job, worker_id, options, should_stop, log, store)
-            tally.add(outcome)
+            jobs = claim_with_variants(engine, job, options, slots)
+            for outcome in run_job(engine, jobs, worker_id, options, should_stop, log, store):
+                tally.add(outcome)
     except SQLAlchemyError as error:  # the server went away, or a lock wait ran out
         raise DatabaseError(f"worker lost the database: {str(error).splitlines()[0]}") from None
     finally:

@@ -44,7 +44,7 @@ class ActorCriticParams(AgentParams):
     critic_lr: float = param(1e-2, positive=True, high=1.0, help="critic (action-value) learning rate")
     num_samples: int = param(30, low=1, help="N: actions sampled per state for the baseline")
     num_components: int = param(2, low=1, help="mixture components: 2 bimodal, 1 unimodal")
-    eval_action: str = param("sample", choices=("sample", "mean"),
+    eval_action: str = param("sample", choices=("sample", "mean"), evaluation=True,
                              help="evaluate with a sampled action, or the heaviest component's mean")
 
 

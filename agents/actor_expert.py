@@ -54,7 +54,8 @@ class ActorExpertParams(AgentParams):
     uniform_fraction: float = param(0.0, low=0.0, high=1.0,
                                     help="share of CCEM samples replaced by uniform actions")
     ascent_for_target: bool = param(False, help="refine the target's greedy action by gradient ascent")
-    ascent_for_eval: bool = param(False, help="refine the evaluation action by gradient ascent")
+    ascent_for_eval: bool = param(False, evaluation=True,
+                                  help="refine the evaluation action by gradient ascent")
     ascent_steps: int = param(10, low=1, help="most gradient-ascent steps on Q")
     ascent_lr: float = param(1e-2, positive=True, help="gradient-ascent step size")
     ascent_tol: float = param(1e-3, low=0.0, help="stop ascent when the mean relative change is below")

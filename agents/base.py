@@ -8,14 +8,16 @@ and ``greedy`` with a batch of states when it evaluates.
 
 from __future__ import annotations
 
-from typing import ClassVar
+import contextlib
+import dataclasses
+from typing import ClassVar, Iterator
 
 import numpy as np
 import torch
 from gymnasium import spaces
 
 from agents.noise import OUNoise
-from agents.params import AgentParams
+from agents.params import AgentParams, evaluation_choices
 from agents.replay import Batch
 
 
@@ -63,6 +65,22 @@ class Agent:
     def update(self, batch: Batch) -> float:
         """One gradient update; returns the sum of its losses so the runner can spot divergence."""
         raise NotImplementedError
+
+    @contextlib.contextmanager
+    def evaluating_as(self, params: AgentParams) -> Iterator[None]:
+        """Evaluate as the agent built with ``params`` would: parameters that differ from this
+        agent's only in evaluation-only fields (``param(evaluation=True)``), which the agent reads
+        when it evaluates, so one training serves several ways of evaluating."""
+        evaluation_only = evaluation_choices(type(self.params))
+        differ = [f.name for f in dataclasses.fields(params)
+                  if getattr(params, f.name) != getattr(self.params, f.name) and f.name not in evaluation_only]
+        if type(params) is not type(self.params) or differ:
+            raise ValueError(f"{self.key}: cannot evaluate as an agent trained differently ({', '.join(differ)})")
+        trained_with, self.params = self.params, params
+        try:
+            yield
+        finally:
+            self.params = trained_with
 
     # -- helpers shared by agents ----------------------------------------------------------------
     def clip(self, actions: torch.Tensor) -> torch.Tensor:

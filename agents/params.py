@@ -18,9 +18,15 @@ class ParamError(ValueError):
 
 
 def param(default: Any, *, low: float | None = None, high: float | None = None,
-          positive: bool = False, choices: tuple | None = None, help: str = "") -> Any:
-    """A dataclass field with validation metadata (bounds are inclusive; ``positive`` means > 0)."""
-    meta = {"low": low, "high": high, "positive": positive, "choices": choices, "help": help}
+          positive: bool = False, choices: tuple | None = None, evaluation: bool = False,
+          help: str = "") -> Any:
+    """A dataclass field with validation metadata (bounds are inclusive; ``positive`` means > 0).
+
+    ``evaluation``: the parameter decides only how the agent is evaluated, never how it trains, so
+    runs that differ in nothing else can share one training (a bool, or a str with ``choices``).
+    """
+    meta = {"low": low, "high": high, "positive": positive, "choices": choices,
+            "evaluation": evaluation, "help": help}
     return dataclasses.field(default=default, metadata=meta)
 
 
@@ -66,6 +72,12 @@ def _check_range(name: str, value: Any, meta: dict) -> None:
 
 def param_fields(params_type: type) -> dict[str, dataclasses.Field]:
     return {f.name: f for f in dataclasses.fields(params_type)}
+
+
+def evaluation_choices(params_type: type) -> dict[str, tuple]:
+    """The evaluation-only parameters (``param(evaluation=True)``) and the values each can take."""
+    return {name: field.metadata["choices"] or (False, True)
+            for name, field in param_fields(params_type).items() if field.metadata.get("evaluation")}
 
 
 def parse_params(params_type: type, raw: dict[str, Any], owner: str = "agent") -> Any:

@@ -48,7 +48,7 @@ class SoftActorCriticParams(AgentParams):
     critic_lr: float = param(1e-2, positive=True, high=1.0, help="Q and V learning rate")
     reward_scale: float = param(10.0, positive=True,
                                 help="rewards times this in the Q target: 1 / temperature (1, 10, 100, 1000)")
-    eval_action: str = param("sample", choices=("sample", "mean"),
+    eval_action: str = param("sample", choices=("sample", "mean"), evaluation=True,
                              help="evaluate with a sampled action, or the squashed mean")
 
 

@@ -1,9 +1,9 @@
 """How fast does each agent learn, per update and per run, beside Stable-Baselines3?
 
-    /work/venv/bin/python benchmarks/agents.py                    # every agent x Bimodal, Pendulum, HalfCheetah
-    /work/venv/bin/python benchmarks/agents.py --quick            # ae, ae_plus, ddpg, sac; fewer repeats
-    /work/venv/bin/python benchmarks/agents.py --agents ddpg sac --envs Pendulum --repeats 5
-    /work/venv/bin/python benchmarks/agents.py --quick --tree before=/path/to/older/checkout
+    python benchmarks/agents.py                    # every agent x Bimodal, Pendulum, HalfCheetah
+    python benchmarks/agents.py --quick            # ae, ae_plus, ddpg, sac; fewer repeats
+    python benchmarks/agents.py --agents ddpg sac --envs Pendulum --repeats 5
+    python benchmarks/agents.py --quick --tree before=/path/to/older/checkout
 
 For every (agent, environment) it measures, one torch thread per process:
 

@@ -1,6 +1,6 @@
 """Each optimised piece beside the plain version it replaced, timed in one process, one thread.
 
-    /work/venv/bin/python benchmarks/components.py [--repeats 2000]
+    python benchmarks/components.py [--repeats 2000]
 
 The plain versions are written out here as they were (tests/test_performance_invariants.py checks
 that both give the same numbers). Each line is the median time of one call, the two versions

@@ -1,8 +1,8 @@
 """How many jobs a second can the queue hand out and take back, with 1 to 8 worker processes?
 
-    /work/venv/bin/python benchmarks/queue.py                          # SQLite and PostgreSQL
-    /work/venv/bin/python benchmarks/queue.py --backends sqlite --workers 1 2 --claims 500
-    /work/venv/bin/python benchmarks/queue.py --write-docs             # also put the table in docs/queue.md
+    python benchmarks/queue.py                          # SQLite and PostgreSQL
+    python benchmarks/queue.py --backends sqlite --workers 1 2 --claims 500
+    python benchmarks/queue.py --write-docs             # also put the table in docs/queue.md
 
 Each measurement is the queue's part of a worker's loop and nothing else: ``reclaim_expired``,
 ``claim`` and ``finish`` of an empty job (a ``RunResult`` with one evaluation point and no

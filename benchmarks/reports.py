@@ -1,6 +1,6 @@
 """How fast are the reports on a database the size of the whole Bimodal chapter?
 
-    /work/venv/bin/python benchmarks/reports.py [--runs 30] [--db PATH] [--repeat 3]
+    python benchmarks/reports.py [--runs 30] [--db PATH] [--repeat 3]
 
 Builds a synthetic SQLite database from the study's own Bimodal presets (every sweep of Chapter 6
 and Section 9.1: 1,190 configurations x 30 runs = 35,700 runs, 151 evaluations each, 5.4 million

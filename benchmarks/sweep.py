@@ -1,9 +1,10 @@
 """Does a sweep scale over the cores, and how long would the whole Bimodal chapter take?
 
-    /work/venv/bin/python benchmarks/sweep.py                 # scaling (16 jobs) and projection (5 runs per class)
-    /work/venv/bin/python benchmarks/sweep.py --quick         # 8 jobs; 1 run per class
-    /work/venv/bin/python benchmarks/sweep.py --per-class 20  # a larger measured part
-    /work/venv/bin/python benchmarks/sweep.py --skip-projection --jobs 32 --rounds 2
+    python benchmarks/sweep.py                 # scaling (16 jobs) and projection (5 runs per class)
+    python benchmarks/sweep.py --quick         # 8 jobs; 1 run per class
+    python benchmarks/sweep.py --per-class 20  # a larger measured part
+    python benchmarks/sweep.py --skip-projection --jobs 32 --rounds 2
+    python benchmarks/sweep.py --skip-scaling --skip-projection   # shared training only
 
 **Scaling.** A real sweep of Actor-Expert on Bimodal (full protocol: 750 steps, 151 evaluations;
 2 x 2 learning rates, ``--jobs / 4`` seeds) is created with ``aectl sweep create`` in a fresh
@@ -22,6 +23,11 @@ The projection is scaled by the measured sweep's own efficiency (the time inside
 sweep's wall time and processes), which includes worker start-up and queue overhead. Where the
 two cores do not run two processes at full speed (see the machine's own speed-up below), run the
 measured part with ``--projection-procs 1`` for the per-run times of a free core.
+
+**Shared training.** ``bimodal-eval-action`` at one run per setting (``--sharing-stride``) run by
+``aectl worker --procs 1`` with shared training (each sample/mean-action pair trained once) and
+with ``--no-shared-training``, in fresh databases: both wall times, and whether both hold the
+same scores.
 
 Beside the speed-up it prints the machine's own: how much faster two processes finish two
 pure-Python loops than one process runs them in turn (2.0 on two free cores). Measured on a
@@ -154,6 +160,26 @@ def scaling(work: Path, jobs: int, rounds: int) -> dict:
             "all_walls": walls, "identical": identical, "machine": machine_parallelism()}
 
 
+# -- shared training -------------------------------------------------------------------------------
+def sharing(work: Path, grid_stride: int, procs: int) -> dict:
+    """bimodal-eval-action (Actor-Critic and Soft Actor-Critic, each by sample and by mean action)
+    at one run per setting, run with and without shared training; both must record the same."""
+    walls, recorded = {}, {}
+    for mode in ("--shared-training", "--no-shared-training"):
+        url = f"sqlite:///{work / f'sharing{mode}.db'}"
+        aectl("sweep", "create", "bimodal-eval-action", "--runs", "1", "--grid-stride", str(grid_stride),
+              "--db", url, cwd=work)
+        print(f"  worker --procs {procs} {mode}, load {load()} ...", flush=True)
+        walls[mode] = aectl("worker", "--procs", str(procs), mode, "--db", url, "--checkpoint-every", "0",
+                            cwd=work)
+        recorded[mode] = {key: (r["score"], r["steps"], r["diverged"]) for key, r in results(url).items()}
+        print(f"    {walls[mode]:.1f} s for {len(recorded[mode])} jobs", flush=True)
+    shared, separate = walls["--shared-training"], walls["--no-shared-training"]
+    return {"jobs": len(recorded["--shared-training"]), "shared_s": shared, "separate_s": separate,
+            "speedup": separate / shared, "procs": procs,
+            "identical": recorded["--shared-training"] == recorded["--no-shared-training"]}
+
+
 # -- projection ------------------------------------------------------------------------------------
 def cost_class(config) -> tuple[str, str]:
     fixed = {k: v for k, v in sorted(config.params.items()) if not k.endswith("_lr") and k not in ("gamma", "tau")}
@@ -229,6 +255,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--projection-procs", type=int, default=CORES,
                         help="worker processes for the measured part (1: per-run times of a free core)")
     parser.add_argument("--skip-scaling", action="store_true")
+    parser.add_argument("--skip-sharing", action="store_true")
+    parser.add_argument("--sharing-stride", type=int, default=3,
+                        help="grid stride of the shared-training sweep (3: 54 jobs; quick 7)")
     parser.add_argument("--skip-projection", action="store_true")
     parser.add_argument("--keep", type=Path, help="keep the databases in this folder")
     parser.add_argument("--json", type=Path, help="also write the numbers to this file")
@@ -248,6 +277,17 @@ def main(argv: list[str] | None = None) -> None:
             print("|---:|---:|---:|---:|---:|---:|---|")
             print(f"| {s['jobs']} | {s['procs1_s']:.1f} s | {s['procs2_s']:.1f} s | {s['speedup']:.2f}x | "
                   f">= {TARGET_SPEEDUP}x | {s['machine']:.2f}x | {'yes' if s['identical'] else 'NO'} |")
+            print()
+        if not args.skip_sharing:
+            print("Shared training: bimodal-eval-action at one run per setting, trained once per "
+                  "sample/mean pair and once per job")
+            stride = 7 if args.quick else args.sharing_stride
+            out["sharing"] = h = sharing(work, stride, 1)
+            print()
+            print("| jobs | shared training | one training per job | speed-up | identical results |")
+            print("|---:|---:|---:|---:|---|")
+            print(f"| {h['jobs']} | {h['shared_s']:.1f} s | {h['separate_s']:.1f} s | {h['speedup']:.2f}x | "
+                  f"{'yes' if h['identical'] else 'NO'} |")
             print()
         if not args.skip_projection:
             print("Projection: the Bimodal chapter (every bimodal-*.toml preset) at thesis scale")

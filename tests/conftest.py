@@ -38,3 +38,15 @@ def pg_url():
     with admin.begin() as conn:
         conn.exec_driver_sql(f"DROP SCHEMA {schema} CASCADE")
     admin.dispose()
+
+
+@pytest.fixture
+def fake_runs(monkeypatch):
+    """``fake_runs(fn)``: the worker's runs become ``fn(config, seed, **options)``, one call per job
+    (the worker hands a job and its evaluation variants to aectl.runner.run_together at once)."""
+    import aectl.runner
+
+    def install(fn):
+        monkeypatch.setattr(aectl.runner, "run_together",
+                            lambda configs, seed, **options: [fn(config, seed, **options) for config in configs])
+    return install

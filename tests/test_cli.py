@@ -206,9 +206,7 @@ def _tiny_sweep(tmp_path) -> str:
     return url
 
 
-def test_a_raising_run_fails_its_job_and_the_worker_goes_on(tmp_path, monkeypatch):
-    import aectl.runner
-
+def test_a_raising_run_fails_its_job_and_the_worker_goes_on(tmp_path, fake_runs):
     url = _tiny_sweep(tmp_path)
     seen = []
 
@@ -218,7 +216,7 @@ def test_a_raising_run_fails_its_job_and_the_worker_goes_on(tmp_path, monkeypatc
             raise RuntimeError("boom")
         return _fake_result(diverged=len(seen) == 3)
 
-    monkeypatch.setattr(aectl.runner, "run", fake_run)
+    fake_runs(fake_run)
     outcomes, lines = _loop(url)
     assert outcomes == {"done": 3, "failed": 1, "released": 0, "lost": 0}
     assert [seed for _, seed in seen] == [0, 0, 1, 1]                    # lowest seed first
@@ -233,8 +231,7 @@ def test_a_raising_run_fails_its_job_and_the_worker_goes_on(tmp_path, monkeypatc
     assert any("FAILED RuntimeError: boom" in line for line in lines)
 
 
-def test_a_lost_lease_drops_the_run_and_max_jobs_limits_claims(tmp_path, monkeypatch):
-    import aectl.runner
+def test_a_lost_lease_drops_the_run_and_max_jobs_limits_claims(tmp_path, fake_runs):
     from aectl.runner import RunInterrupted
 
     url = _tiny_sweep(tmp_path)
@@ -250,7 +247,7 @@ def test_a_lost_lease_drops_the_run_and_max_jobs_limits_claims(tmp_path, monkeyp
             time.sleep(0.02)
         raise RunInterrupted("stopped")
 
-    monkeypatch.setattr(aectl.runner, "run", stolen_run)
+    fake_runs(stolen_run)
     outcomes, _ = _loop(url, lease_s=0.3, max_jobs=1)
     assert outcomes == {"done": 0, "failed": 0, "released": 0, "lost": 1}
     with engine.connect() as conn:

@@ -90,6 +90,21 @@ params = { actor_lr = 1e-2 }
     assert math.isclose(estimate.by_group[("B", "ddpg", "Bimodal")], 3 * per_run)
 
 
+def test_runs_that_differ_only_in_how_they_evaluate_train_once(tmp_path):
+    # bimodal-eval-action at stride 2: 16 Actor-Critic settings and 32 Soft Actor-Critic ones
+    # (4 x 4 learning rates, 2 reward scales), each evaluated by sample and by mean, two runs
+    # each; the worker trains each pair once.
+    plan = sweeps.plan_sweep(sweeps.load_sweep("bimodal-eval-action"), runs=2, grid_stride=2)
+    cache = CostCache(tmp_path / "costs.json")
+    fill(cache, [plan], RunCost(1e-3, 1e-2))
+    estimate = costs.estimate(plan, cache)
+    training, evaluations = 750 * 1e-3, 151 * 1e-2
+    pairs = (16 + 32) * 2
+    assert len(plan.job_keys()) == 2 * pairs
+    assert math.isclose(estimate.core_seconds, pairs * training + 2 * pairs * evaluations)
+    assert math.isclose(sum(estimate.by_group.values()), 2 * pairs * (training + evaluations))
+
+
 def test_the_cache_keeps_measurements_per_machine_and_survives_a_bad_file(tmp_path):
     path = tmp_path / "costs.json"
     config = RunConfig.build("ddpg", "Bimodal")

@@ -329,8 +329,7 @@ def test_a_checkpoint_that_cannot_be_written_does_not_fail_the_job(tmp_path, mon
     engine.dispose()
 
 
-def test_checkpoints_of_failed_jobs_go_and_of_lost_jobs_stay(tmp_path, monkeypatch):
-    import aectl.runner
+def test_checkpoints_of_failed_jobs_go_and_of_lost_jobs_stay(tmp_path, fake_runs):
     from aectl.runner import RunInterrupted
 
     url = f"sqlite:///{tmp_path / 'books.db'}"
@@ -356,7 +355,7 @@ def test_checkpoints_of_failed_jobs_go_and_of_lost_jobs_stay(tmp_path, monkeypat
         checkpoint.save({"t": 99})                                       # vetoed: not ours any more
         raise RunInterrupted("stopped")
 
-    monkeypatch.setattr(aectl.runner, "run", failing_then_stolen)
+    fake_runs(failing_then_stolen)
     outcomes, _ = _loop(url, lease_s=0.3)
     engine.dispose()
     assert outcomes == {"done": 0, "failed": 1, "released": 0, "lost": 1}

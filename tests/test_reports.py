@@ -12,8 +12,10 @@ import hashlib
 import io
 import json
 import math
+import shutil
 import statistics
 import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -31,7 +33,7 @@ from aectl.reports.figures import curves_figure, sensitivity_figure
 from aectl.reports.selection import Variant, best_settings, sensitivity, setting_scores, shortfalls, variants
 from aectl.reports.tables import best_params_table, format_sci, format_score, render
 
-AECTL = "/work/venv/bin/aectl"
+AECTL = shutil.which("aectl") or str(Path(sys.executable).with_name("aectl"))
 EVAL_EVERY = 5
 RUNS = 3
 

@@ -18,6 +18,7 @@ def worker(
     lease: Annotated[float, typer.Option("--lease", metavar="SECONDS", help="lease length; a job whose worker stops renewing it is reclaimed after this")] = 300.0,
     max_attempts: Annotated[int, typer.Option("--max-attempts", help="a job whose lease expired this many times is failed")] = 3,
     checkpoint_every: Annotated[float, typer.Option("--checkpoint-every", metavar="SECONDS", help="save a running job's state this often (and when stopped), so it resumes instead of starting over; 0: no checkpoints")] = 600.0,
+    shared_training: Annotated[bool, typer.Option("--shared-training/--no-shared-training", help="train once for jobs that differ only in how they evaluate (sample vs mean action), each getting its own result")] = True,
     db: DbOption = None,
 ) -> None:
     """Claim jobs from the queue, run them, and record their results.
@@ -43,7 +44,8 @@ def worker(
             raise UserError(f"--checkpoint-every must be 0 (no checkpoints) or positive, got {checkpoint_every}")
         options = WorkerOptions(url=db, sweep=sweep, max_jobs=max_jobs, max_time=max_time, wait=wait,
                                 lease_s=lease, max_attempts=max_attempts,
-                                checkpoint_every_s=checkpoint_every or None)
+                                checkpoint_every_s=checkpoint_every or None,
+                                share_training=shared_training)
         summary = run_workers(options, procs or default_procs())
     outcome = summary.outcomes
     counts = summary.counts
