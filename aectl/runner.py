@@ -12,6 +12,10 @@ from the seed, so the same (config, seed) gives bitwise the same result on the s
 or infinity in a loss, an action or a return ends the run as *diverged*, keeping the evaluations
 it reached; it is a result, not an error.
 
+Evaluation draws its random numbers from streams of its own, so how a run evaluates never changes
+how it trains; ``run_together`` uses that to train once for configurations that differ only in how
+they evaluate (sample vs mean action), giving each the result of its own run.
+
 A run is a ``Run`` object whose whole state can be captured (``state_dict``) and restored
 (``load_state_dict``) between two steps; ``run(checkpoint=...)`` saves it every so often and when
 asked to stop, and resumes from it, so an interrupted-and-resumed run gives bitwise the result of
