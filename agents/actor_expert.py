@@ -19,6 +19,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import math
+from typing import Callable
 
 import numpy as np
 import torch
@@ -97,6 +98,13 @@ class ActorExpertNetwork(nn.Module):
             return self.expert(obs, features, actions)
         return self.expert(features, actions)
 
+    def q_of_actions(self, obs: torch.Tensor, features: torch.Tensor) -> Callable[[torch.Tensor], torch.Tensor]:
+        """Q at these states as a function of the actions, for many calls: the late-fusion Expert
+        computes its state part once (the PICNN's convex path mixes state and action at every layer)."""
+        if self.concave:
+            return lambda actions: self.expert(obs, features, actions)
+        return self.expert.of_actions(features)
+
     def actor_parameters(self) -> list[nn.Parameter]:
         return [*self.actor_state.parameters(), *self.actor.parameters()]
 
@@ -139,13 +147,14 @@ class ActorExpert(Agent):
                features: torch.Tensor | None = None) -> torch.Tensor:
         """Gradient ascent on the online Q from ``actions`` ([B, D] or [B, N, D]) at states ``obs``.
 
-        Only the actions move, so the Expert's state features are computed once, not every step."""
+        Only the actions move, so what depends on the states alone (the Expert's state features,
+        the state part of its fused layer) is computed once, not every step."""
         p = self.params
-        if features is None:
-            with torch.no_grad():
+        with torch.no_grad():
+            if features is None:
                 features = self.net.expert_state(obs)
-        return ascend_q(lambda a: self.net.q_from(obs, features, a), actions, self.low, self.high,
-                        p.ascent_steps, p.ascent_lr, p.ascent_tol)
+            q_of = self.net.q_of_actions(obs, features)
+        return ascend_q(q_of, actions, self.low, self.high, p.ascent_steps, p.ascent_lr, p.ascent_tol)
 
     # -- learning ----------------------------------------------------------------------------------
     def update(self, batch: Batch) -> float:

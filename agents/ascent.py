@@ -21,7 +21,7 @@ def ascend_q(q_of: Callable[[torch.Tensor], torch.Tensor], actions: torch.Tensor
     active = torch.ones(a.shape[:-1], dtype=torch.bool)
     for _ in range(steps):
         with torch.enable_grad():
-            a_var = a.clone().requires_grad_(True)
+            a_var = a.detach().requires_grad_(True)  # a view: every step's ``a`` is a new tensor
             (grad,) = torch.autograd.grad(q_of(a_var).sum(), a_var)
         with torch.no_grad():
             stepped = torch.maximum(torch.minimum(a + lr * grad, high), low)

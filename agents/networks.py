@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import math
 import weakref
+from typing import Callable
 
 import torch
 from torch import nn
@@ -78,12 +79,22 @@ class LateFusionQ(nn.Module):
 
     def forward(self, features: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         w_state, w_action = self.fuse.weight.split(self.split_sizes, dim=1)
+        return self.fused(F.linear(features, w_state, self.fuse.bias), w_action, actions)
+
+    def of_actions(self, features: torch.Tensor) -> Callable[[torch.Tensor], torch.Tensor]:
+        """Q at these states as a function of the actions alone, for callers that evaluate it many
+        times at the same states (gradient ascent): the state part is computed once, not per call."""
+        w_state, w_action = self.fuse.weight.split(self.split_sizes, dim=1)
         state_part = F.linear(features, w_state, self.fuse.bias)
+        return lambda actions: self.fused(state_part, w_action, actions)
+
+    def fused(self, state_part: torch.Tensor, w_action: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """relu(W_s f + b + W_a a) -> 1, from the state part W_s f + b."""
         action_part = F.linear(actions, w_action)
-        per_state = actions.dim() == features.dim() + 1
+        per_state = actions.dim() == state_part.dim() + 1
         if per_state:
             state_part = state_part.unsqueeze(-2)
-        if not torch.is_grad_enabled() and action_part.shape[:-1 - per_state] == features.shape[:-1]:
+        if not torch.is_grad_enabled() and action_part.shape[:-1 - per_state] == state_part.shape[:-1 - per_state]:
             # Nothing differentiates through this: add and rectify in place, sparing two buffers
             # of [B, N, 200] (addition commutes bit for bit, so the values are the same).
             hidden = action_part.add_(state_part).relu_()
