@@ -38,6 +38,7 @@ from gymnasium.utils import seeding
 
 from aectl.checkpoint import CheckpointMismatch, env_state, generator_state, load_env_state
 from aectl.config import RunConfig
+from aectl.memory import keep_freed_memory
 from agents.base import Agent
 from agents.params import AgentParams
 from agents.registry import get_agent
@@ -319,6 +320,7 @@ class Run:
                  on_progress: Callable[[int, int], None] | None = None,
                  variants: Sequence[RunConfig] = ()):
         self.clock_start = time.perf_counter()
+        keep_freed_memory()  # once per process: updates reuse their tensors' memory (aectl/memory.py)
         self.config, self.seed, self.on_progress = config, seed, on_progress
         self.protocol = proto = config.protocol
         allowed = config.evaluation_variants()

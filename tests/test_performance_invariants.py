@@ -222,3 +222,56 @@ def test_runs_leave_denormal_flushing_off():
     with flushing_denormals():
         assert (tiny * 1.0).item() == 0.0
     assert (tiny * 1.0).item() != 0.0
+
+
+def test_late_fusion_of_actions_is_the_forward_at_fixed_states():
+    torch.manual_seed(3)
+    q, features = LateFusionQ(200, 2), torch.randn(32, 200)
+    actions = [torch.rand(32, 10, 2) * 4 - 2 for _ in range(3)]
+    of_actions = q.of_actions(features)
+    for a in actions:                                   # the state part computed once serves every call
+        assert torch.equal(of_actions(a), q(features, a))
+        a_var, b_var = a.clone().requires_grad_(True), a.clone().requires_grad_(True)
+        (g_fast,) = torch.autograd.grad(of_actions(a_var).sum(), a_var)
+        (g_plain,) = torch.autograd.grad(q(features, b_var).sum(), b_var)
+        assert torch.equal(g_fast, g_plain)
+
+
+FAULTS_SCRIPT = """
+import resource, sys, torch
+import aectl.memory
+from aectl.config import RunConfig
+from aectl.runner import Run
+if sys.argv[1] == "default":
+    aectl.memory._configured = False                   # as if the thresholds could not be set
+elif not aectl.memory.keep_freed_memory():
+    print("unsupported"); raise SystemExit
+torch.set_num_threads(1)
+config = RunConfig.build("sql", "Bimodal", protocol={"train_steps": 300, "eval_every": 301})
+with Run(config, 0) as run:                            # [960, 200] activations in every update
+    run.begin(evaluate=False)
+    for _ in range(80):
+        run.step()
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    for _ in range(200):
+        run.step()
+    print(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+"""
+
+
+def test_updates_reuse_freed_memory_instead_of_faulting_pages_in_again():
+    import subprocess
+    import sys
+
+    counts = {}
+    for mode in ("default", "keep"):
+        out = subprocess.run([sys.executable, "-c", FAULTS_SCRIPT, mode], capture_output=True, text=True,
+                             check=True).stdout.strip()
+        if out == "unsupported":
+            pytest.skip("not glibc: malloc thresholds cannot be set")
+        counts[mode] = int(out)
+    # glibc's defaults map freed blocks afresh: from about 6 to a few hundred page faults per Soft
+    # Q-learning step (glibc adapts its threshold as it goes, differently from process to
+    # process); kept, at most about 1.5 per step (first touches of a growing heap).
+    assert counts["keep"] < 200 * 3
+    assert counts["default"] > 2 * counts["keep"]
