@@ -25,6 +25,8 @@ def param(default: Any, *, low: float | None = None, high: float | None = None,
     ``evaluation``: the parameter decides only how the agent is evaluated, never how it trains, so
     runs that differ in nothing else can share one training (a bool, or a str with ``choices``).
     """
+    if evaluation and choices is None and not isinstance(default, bool):
+        raise TypeError("an evaluation-only parameter is a bool or has choices: its values are enumerated")
     meta = {"low": low, "high": high, "positive": positive, "choices": choices,
             "evaluation": evaluation, "help": help}
     return dataclasses.field(default=default, metadata=meta)

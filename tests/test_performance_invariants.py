@@ -237,41 +237,41 @@ def test_late_fusion_of_actions_is_the_forward_at_fixed_states():
         assert torch.equal(g_fast, g_plain)
 
 
-FAULTS_SCRIPT = """
-import resource, sys, torch
+MALLOC_SCRIPT = """
+import ctypes, ctypes.util, sys, torch
 import aectl.memory
-from aectl.config import RunConfig
-from aectl.runner import Run
-if sys.argv[1] == "default":
-    aectl.memory._configured = False                   # as if the thresholds could not be set
-elif not aectl.memory.keep_freed_memory():
+class MallInfo2(ctypes.Structure):
+    _fields_ = [(name, ctypes.c_size_t) for name in ("arena", "ordblks", "smblks", "hblks", "hblkhd",
+                                                     "usmblks", "fsmblks", "uordblks", "fordblks", "keepcost")]
+try:
+    mallinfo2 = ctypes.CDLL(ctypes.util.find_library("c")).mallinfo2
+except (OSError, AttributeError):
     print("unsupported"); raise SystemExit
-torch.set_num_threads(1)
-config = RunConfig.build("sql", "Bimodal", protocol={"train_steps": 300, "eval_every": 301})
-with Run(config, 0) as run:                            # [960, 200] activations in every update
-    run.begin(evaluate=False)
-    for _ in range(80):
-        run.step()
-    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
-    for _ in range(200):
-        run.step()
-    print(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+mallinfo2.restype = MallInfo2
+if sys.argv[1] == "keep" and not aectl.memory.keep_freed_memory():
+    print("unsupported"); raise SystemExit
+before = mallinfo2()
+x = torch.ones(5_000_000)                              # 20 MB
+during = mallinfo2()
+del x
+after = mallinfo2()
+print(during.hblks - before.hblks, after.arena - before.arena)
 """
 
 
-def test_updates_reuse_freed_memory_instead_of_faulting_pages_in_again():
+def test_freed_tensor_memory_stays_in_the_heap_for_reuse():
     import subprocess
     import sys
 
-    counts = {}
+    seen = {}
     for mode in ("default", "keep"):
-        out = subprocess.run([sys.executable, "-c", FAULTS_SCRIPT, mode], capture_output=True, text=True,
-                             check=True).stdout.strip()
-        if out == "unsupported":
+        out = subprocess.run([sys.executable, "-c", MALLOC_SCRIPT, mode], capture_output=True, text=True,
+                             check=True).stdout.split()
+        if out == ["unsupported"]:
             pytest.skip("not glibc: malloc thresholds cannot be set")
-        counts[mode] = int(out)
-    # glibc's defaults map freed blocks afresh: from about 6 to a few hundred page faults per Soft
-    # Q-learning step (glibc adapts its threshold as it goes, differently from process to
-    # process); kept, at most about 1.5 per step (first touches of a growing heap).
-    assert counts["keep"] < 200 * 3
-    assert counts["default"] > 2 * counts["keep"]
+        seen[mode] = tuple(map(int, out))
+    mapped, _ = seen["default"]
+    assert mapped == 1                  # glibc's default: a block this large is mapped, and unmapped when freed
+    mapped, heap_growth = seen["keep"]
+    assert mapped == 0                  # kept: it comes from the heap ...
+    assert heap_growth >= 20_000_000    # ... which keeps it after it is freed, for the next update

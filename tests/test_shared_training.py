@@ -22,6 +22,8 @@ from aectl.db import Config, Evaluation, Job, Result, make_engine, unpack
 from aectl.runner import Run, RunInterrupted, run, run_together
 from agents.actor_critic import ActorCritic
 from agents.base import Agent
+from agents.params import evaluation_choices
+from agents.registry import agent_keys, get_agent
 
 BIMODAL = {"train_steps": 120, "eval_every": 10, "eval_episodes": 4}
 PENDULUM = {"train_steps": 260, "eval_every": 50, "eval_episodes": 2}
@@ -46,6 +48,35 @@ def test_how_a_run_evaluates_never_moves_its_training():
     for name in ("actor", "critic"):
         for key, value in weights_a[name].items():
             assert torch.equal(value, weights_b[name][key]), f"{name}.{key}"
+
+
+EVALUATION_PARAMS = [(key, name) for key in agent_keys()
+                     for name in evaluation_choices(get_agent(key).Params)]
+
+
+def test_there_are_evaluation_only_parameters_to_share_training_over():
+    assert {("ac", "eval_action"), ("sac", "eval_action"), ("ae", "ascent_for_eval")} <= set(EVALUATION_PARAMS)
+
+
+@pytest.mark.parametrize("agent, name", EVALUATION_PARAMS)
+def test_an_evaluation_only_parameter_never_changes_training(agent, name):
+    # What param(evaluation=True) promises, for every agent that declares one: each value trains
+    # the same agent, weight for weight.
+    trained = []
+    for value in evaluation_choices(get_agent(agent).Params)[name]:
+        config = RunConfig.build(agent, "Bimodal", {name: value}, protocol=BIMODAL)
+        with Run(config, 7) as one:
+            result = one.train()
+            trained.append((result.episode_returns, one.agent.state_dict()))
+    (returns, state), *others = trained
+    networks = [name for name, value in state.items() if isinstance(value, dict) and "state" not in value
+                and value and all(isinstance(v, torch.Tensor) for v in value.values())]
+    assert networks                                     # the comparison below compares something
+    for other_returns, other_state in others:
+        assert other_returns == returns
+        for module in networks:
+            for key, value in state[module].items():
+                assert torch.equal(value, other_state[module][key]), f"{module}.{key}"
 
 
 @pytest.mark.parametrize("agent, env, params, protocol", [
