@@ -88,6 +88,12 @@ def in_sweep(job_table, sweep: str):
 
 
 # -- claiming ------------------------------------------------------------------------------------
+def _claimed_by(worker_id: str, lease_s: float) -> dict:
+    """The column values of a claim: running under ``worker_id``, one more attempt, a fresh lease."""
+    return {"state": "running", "worker": worker_id, "attempts": jobs.c.attempts + 1,
+            "lease_expires": db_now() + float(lease_s), "started_at": db_now(), "finished_at": None}
+
+
 def claim(engine: Engine, worker_id: str, lease_s: float = DEFAULT_LEASE_S,
           sweep: str | None = None) -> ClaimedJob | None:
     """Atomically take one pending job (lowest seed first, then oldest) or return None."""
@@ -101,9 +107,7 @@ def claim(engine: Engine, worker_id: str, lease_s: float = DEFAULT_LEASE_S,
     pick = pick.order_by(candidate.c.seed, candidate.c.id).limit(1)
     locked_pick = pick.with_for_update(skip_locked=True)
     statement = (update(jobs).where(jobs.c.id == locked_pick.scalar_subquery(), jobs.c.state == "pending")
-                 .values(state="running", worker=worker_id, attempts=jobs.c.attempts + 1,
-                         lease_expires=db_now() + float(lease_s), started_at=db_now(),
-                         finished_at=None)
+                 .values(**_claimed_by(worker_id, lease_s))
                  .returning(jobs.c.id, jobs.c.config_id, jobs.c.seed, jobs.c.attempts))
     # On PostgreSQL a claim can come back empty while pending rows exist: rows other claimers hold
     # are skipped, and a row whose state changed under the lock is dropped rather than replaced
@@ -137,9 +141,7 @@ def claim_variants(engine: Engine, job: ClaimedJob, config_ids: Iterable[str],
         wanted = and_(wanted, in_sweep(jobs, sweep))
     # The state test is repeated under the row lock, so on PostgreSQL a job another worker claims
     # at the same moment is skipped, not taken twice; SQLite holds the write lock from BEGIN.
-    statement = (update(jobs).where(wanted)
-                 .values(state="running", worker=job.worker, attempts=jobs.c.attempts + 1,
-                         lease_expires=db_now() + float(lease_s), started_at=db_now(), finished_at=None)
+    statement = (update(jobs).where(wanted).values(**_claimed_by(job.worker, lease_s))
                  .returning(jobs.c.id, jobs.c.config_id, jobs.c.seed, jobs.c.attempts))
     with write_transaction(engine) as conn:
         rows = sorted(conn.execute(statement).all(), key=lambda row: ids.index(row.config_id))

@@ -238,6 +238,11 @@ class WorkerCheckpoint:
             self.log(f"{self.where}: could not save its checkpoint ({type(error).__name__}: {error})")
 
 
+def describe(job: queue.ClaimedJob) -> str:
+    """How the worker's log names a claim."""
+    return f"job {job.id} (config {job.config_id}, seed {job.seed}, attempt {job.attempts})"
+
+
 def run_job(engine, jobs: list[queue.ClaimedJob], worker_id: str, options: WorkerOptions,
             should_stop: Callable[[], bool], log: Callable[[str], None],
             store: CheckpointStore | None = None) -> list[str]:
@@ -254,7 +259,7 @@ def run_job(engine, jobs: list[queue.ClaimedJob], worker_id: str, options: Worke
     first = jobs[0]
     heartbeat = Heartbeat(engine, jobs, options.lease_s)
     heartbeat.start()
-    where = f"job {first.id} (config {first.config_id}, seed {first.seed}, attempt {first.attempts})"
+    where = describe(first)
     if len(jobs) > 1:
         where += f" with {', '.join(f'job {job.id}' for job in jobs[1:])}"
     checkpoint = None
@@ -300,7 +305,7 @@ def run_job(engine, jobs: list[queue.ClaimedJob], worker_id: str, options: Worke
 def record(engine, job: queue.ClaimedJob, config, result, worker_id: str, log: Callable[[str], None],
            store: CheckpointStore | None, trained_with: list[int]) -> str:
     """Write one finished job's result ('done'), or report that its claim was lost ('lost')."""
-    where = f"job {job.id} (config {job.config_id}, seed {job.seed}, attempt {job.attempts})"
+    where = describe(job)
     resumed_at = getattr(result, "resumed_at", [])
     if not queue.finish(engine, job, result, provenance(worker_id, job, resumed_at, trained_with)):
         log(f"{where}: finished but its lease was lost; result discarded")
