@@ -145,15 +145,20 @@ class ActorExpert(Agent):
 
     def ascend(self, obs: torch.Tensor, actions: torch.Tensor,
                features: torch.Tensor | None = None) -> torch.Tensor:
-        """Gradient ascent on the online Q from ``actions`` ([B, D] or [B, N, D]) at states ``obs``.
+        """Gradient ascent on the online Q from ``actions`` ([B, D] or [B, N, D]) at states ``obs``."""
+        return self.ascend_on(self.q_at(obs, features), actions)
 
-        Only the actions move, so what depends on the states alone (the Expert's state features,
-        the state part of its fused layer) is computed once, not every step."""
-        p = self.params
+    def q_at(self, obs: torch.Tensor, features: torch.Tensor | None = None) -> Callable[[torch.Tensor], torch.Tensor]:
+        """The online Q at states ``obs`` as a function of the actions. Only the actions move in
+        gradient ascent, so what depends on the states alone (the Expert's state features, the
+        state part of its fused layer) is computed once, not every step."""
         with torch.no_grad():
             if features is None:
                 features = self.net.expert_state(obs)
-            q_of = self.net.q_of_actions(obs, features)
+            return self.net.q_of_actions(obs, features)
+
+    def ascend_on(self, q_of: Callable[[torch.Tensor], torch.Tensor], actions: torch.Tensor) -> torch.Tensor:
+        p = self.params
         return ascend_q(q_of, actions, self.low, self.high, p.ascent_steps, p.ascent_lr, p.ascent_tol)
 
     # -- learning ----------------------------------------------------------------------------------

@@ -35,7 +35,6 @@ class ActorExpertPlus(ActorExpert):
     def empirical_distribution(self, obs: torch.Tensor, samples: torch.Tensor,
                                features: torch.Tensor | None = None) -> torch.Tensor:
         """Algorithm 3: improve every sample by gradient ascent on Q, then keep the top quantile."""
-        if features is None:
-            features = self.net.expert_state(obs)
-        improved = self.ascend(obs, samples, features)
-        return top_by_value(self.net.q_from(obs, features, improved), improved, self.num_elites)
+        q_of = self.q_at(obs, features)        # serves the ascent and the ranking after it
+        improved = self.ascend_on(q_of, samples)
+        return top_by_value(q_of(improved), improved, self.num_elites)
