@@ -24,6 +24,14 @@ def sqlite_url(tmp_path):
     return f"sqlite:///{tmp_path / 'aectl.db'}"
 
 
+@pytest.fixture(params=["sqlite", pytest.param("postgres", marks=pytest.mark.postgres)])
+def url(request, tmp_path):
+    """A fresh database URL, once on SQLite and once on the test PostgreSQL server."""
+    if request.param == "sqlite":
+        return f"sqlite:///{tmp_path / 'queue.db'}"
+    return request.getfixturevalue("pg_url")
+
+
 @pytest.fixture
 def pg_url():
     """A URL of the test PostgreSQL server whose search path is a schema of its own, dropped after."""

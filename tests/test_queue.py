@@ -23,13 +23,6 @@ NUM_WORKERS = 8
 NUM_EVALS = 3
 
 
-@pytest.fixture(params=["sqlite", pytest.param("postgres", marks=pytest.mark.postgres)])
-def url(request, tmp_path):
-    if request.param == "sqlite":
-        return f"sqlite:///{tmp_path / 'queue.db'}"
-    return request.getfixturevalue("pg_url")
-
-
 def add_jobs(url: str, n: int, configs: int = 1) -> object:
     engine = make_engine(url)
     init_schema(engine)

@@ -228,13 +228,6 @@ def test_the_worker_trains_once_per_pair_and_records_what_separate_runs_would(tm
     assert all(value[2]["trained_with"] == [] for value in separate["results"].values())
 
 
-@pytest.fixture(params=["sqlite", pytest.param("postgres", marks=pytest.mark.postgres)])
-def url(request, tmp_path):
-    if request.param == "sqlite":
-        return f"sqlite:///{tmp_path / 'q.db'}"
-    return request.getfixturevalue("pg_url")
-
-
 def pair_jobs(engine):
     with engine.connect() as conn:
         rows = conn.execute(select(Job.id, Job.config_id, Job.seed, Config.spec).join(Config)).all()
