@@ -2,7 +2,9 @@
 
 Used by Actor-Expert+ to improve its sampled actions (Algorithm 3) and by the "better maximizing
 action" variants to refine the actor's greedy action. Each action stops on its own once a step moves
-it by at most ``tol`` (mean absolute change relative to the action range).
+it by at most ``tol`` (mean absolute change relative to the action range). ``q_of`` may bring its
+own ``action_gradient`` (the late-fusion Expert's, agents.networks.ActionValues), computed without
+a graph; autograd's is the fallback.
 """
 
 from __future__ import annotations
@@ -19,10 +21,9 @@ def ascend_q(q_of: Callable[[torch.Tensor], torch.Tensor], actions: torch.Tensor
     half_range = (high - low) / 2
     a = actions.detach().clone()
     active = torch.ones(a.shape[:-1], dtype=torch.bool)
+    gradient = getattr(q_of, "action_gradient", None) or (lambda actions: autograd_gradient(q_of, actions))
     for _ in range(steps):
-        with torch.enable_grad():
-            a_var = a.detach().requires_grad_(True)  # a view: every step's ``a`` is a new tensor
-            (grad,) = torch.autograd.grad(q_of(a_var).sum(), a_var)
+        grad = gradient(a)
         with torch.no_grad():
             stepped = torch.maximum(torch.minimum(a + lr * grad, high), low)
             stepped = torch.where(active.unsqueeze(-1), stepped, a)
@@ -32,3 +33,11 @@ def ascend_q(q_of: Callable[[torch.Tensor], torch.Tensor], actions: torch.Tensor
         if not active.any():
             break
     return a
+
+
+def autograd_gradient(q_of: Callable[[torch.Tensor], torch.Tensor], actions: torch.Tensor) -> torch.Tensor:
+    """dQ/da of each action, as the gradient of the sum of the values."""
+    with torch.enable_grad():
+        a_var = actions.detach().requires_grad_(True)  # a view: the caller's tensor gets no grad
+        (grad,) = torch.autograd.grad(q_of(a_var).sum(), a_var)
+    return grad

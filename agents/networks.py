@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import math
 import weakref
-from typing import Callable
 
 import torch
 from torch import nn
@@ -81,12 +80,10 @@ class LateFusionQ(nn.Module):
         w_state, w_action = self.fuse.weight.split(self.split_sizes, dim=1)
         return self.fused(F.linear(features, w_state, self.fuse.bias), w_action, actions)
 
-    def of_actions(self, features: torch.Tensor) -> Callable[[torch.Tensor], torch.Tensor]:
+    def of_actions(self, features: torch.Tensor) -> "ActionValues":
         """Q at these states as a function of the actions alone, for callers that evaluate it many
         times at the same states (gradient ascent): the state part is computed once, not per call."""
-        w_state, w_action = self.fuse.weight.split(self.split_sizes, dim=1)
-        state_part = F.linear(features, w_state, self.fuse.bias)
-        return lambda actions: self.fused(state_part, w_action, actions)
+        return ActionValues(self, features)
 
     def fused(self, state_part: torch.Tensor, w_action: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """relu(W_s f + b + W_a a) -> 1, from the state part W_s f + b."""
@@ -101,6 +98,36 @@ class LateFusionQ(nn.Module):
         else:
             hidden = F.relu(state_part + action_part)
         return F.linear(hidden, self.out.weight, self.out.bias).squeeze(-1)
+
+
+class ActionValues:
+    """Q(s, a) of a late-fusion head at fixed states, as a function of the actions [B, D] or [B, N, D].
+
+    The state part W_s f + b is computed once. ``action_gradient`` gives dQ/da without building a
+    graph: the output layer's gradient is its weight row w, the ReLU passes it where its input is
+    positive, and the action part maps it back, dQ/da = W_a^T (w * 1[W_s f + b + W_a a > 0]). These
+    are the operations autograd runs for the sum of the values, in its order, so the numbers are
+    its own bit for bit (tests/test_performance_invariants.py); it skips the output layer's forward
+    pass, the [.., 200] gradient product and the graph's bookkeeping, most of a gradient-ascent step.
+    """
+
+    def __init__(self, head: LateFusionQ, features: torch.Tensor):
+        self.head = head
+        w_state, self.w_action = head.fuse.weight.split(head.split_sizes, dim=1)
+        self.state_part = F.linear(features, w_state, head.fuse.bias)
+
+    def __call__(self, actions: torch.Tensor) -> torch.Tensor:
+        return self.head.fused(self.state_part, self.w_action, actions)
+
+    @torch.no_grad()
+    def action_gradient(self, actions: torch.Tensor) -> torch.Tensor:
+        """dQ(s, a)/da for every action, shaped as ``actions``."""
+        state_part = self.state_part.unsqueeze(-2) if actions.dim() == self.state_part.dim() + 1 else self.state_part
+        pre_activation = F.linear(actions, self.w_action).add_(state_part)
+        # ReLU's backward, autograd's own kernel: the output row where the input is > 0, else 0.
+        out_row = self.head.out.weight[0].expand_as(pre_activation)
+        passed = torch.ops.aten.threshold_backward(out_row, pre_activation, 0)
+        return passed.view(-1, passed.shape[-1]).mm(self.w_action).view(actions.shape)
 
 
 class StateActionQ(nn.Module):
@@ -122,6 +149,30 @@ class MLP(nn.Sequential):
         for layer in self:
             x = F.linear(x, layer.weight, layer.bias) if isinstance(layer, nn.Linear) else F.relu(x)
         return x
+
+
+@torch.no_grad()
+def input_gradient(net: MLP, inputs: torch.Tensor) -> torch.Tensor:
+    """d(sum of ``net(inputs)``)/d inputs for a single-output ReLU MLP, without building a graph.
+
+    Backwards from the output layer's weight row: each ReLU passes the gradient where its output
+    is positive (autograd's own kernel) and each hidden layer maps it back through its weight.
+    These are the operations autograd runs, in its order, so the numbers are its own bit for bit
+    (tests/test_performance_invariants.py); the output layer's forward pass and the graph are
+    skipped.
+    """
+    *hidden, output = [layer for layer in net if isinstance(layer, nn.Linear)]
+    if output.out_features != 1:
+        raise ValueError("input_gradient: the network must have a single output")
+    activations, x = [], inputs
+    for layer in hidden:
+        x = F.linear(x, layer.weight, layer.bias).relu_()
+        activations.append(x)
+    grad = output.weight[0].expand_as(x)
+    for layer, activation in zip(reversed(hidden), reversed(activations)):
+        grad = torch.ops.aten.threshold_backward(grad, activation, 0)
+        grad = grad.reshape(-1, grad.shape[-1]).mm(layer.weight).view(*activation.shape[:-1], layer.in_features)
+    return grad
 
 
 def mlp(in_dim: int, out_dim: int, hidden: tuple[int, ...] = (HIDDEN, HIDDEN)) -> nn.Sequential:

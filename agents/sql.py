@@ -35,7 +35,7 @@ import torch
 from torch.nn import functional as F
 
 from agents.base import Agent, obs_tensor
-from agents.networks import adam, descend, mlp, soft_update
+from agents.networks import adam, descend, input_gradient, mlp, soft_update
 from agents.params import AgentParams, ParamError, param
 from agents.registry import register
 from agents.replay import Batch
@@ -111,7 +111,10 @@ class SoftQLearning(Agent):
         """Sampler outputs: one per state [B, D], or n per state [B, n, D]."""
         if n is not None:
             obs = obs.unsqueeze(1).expand(-1, n, -1)
-        z = torch.randn(*obs.shape[:-1], self.action_dim)
+        return self.squash(obs, torch.randn(*obs.shape[:-1], self.action_dim))
+
+    def squash(self, obs: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+        """The sampler's action for noise z at states obs (the same leading shape)."""
         return self.center + self.half_range * torch.tanh(self.sampler(torch.cat([obs, z], -1)))
 
     # -- acting ------------------------------------------------------------------------------------
@@ -148,22 +151,40 @@ class SoftQLearning(Agent):
         return loss.item()
 
     def update_sampler(self, obs: torch.Tensor) -> float:
-        particles = self.sample(obs, self.params.svgd_particles)
-        fixed = particles[:, self.num_updated:].detach()
-        updated = particles[:, : self.num_updated]
+        k = self.num_updated
+        states = obs.unsqueeze(1).expand(-1, self.params.svgd_particles, -1)
+        z = torch.randn(*states.shape[:-1], self.action_dim)   # one draw for all the particles
+        # Only the updated particles need the sampler's gradient: the fixed ones run without a
+        # graph, so the backward pass covers half the rows (the same particles, bit for bit).
+        updated = self.squash(states[:, :k], z[:, :k])
+        with torch.no_grad():
+            fixed = self.squash(states[:, k:], z[:, k:])
         direction = self.svgd_direction(obs, fixed, updated)
         # The sampler's gradient is -phi at each updated particle: descend -sum y_i . phi(y_i).
         loss = -(updated * direction).sum(-1).mean()
         descend(self.sampler_optimizer, loss)
         return loss.item()
 
+    def log_density_gradient(self, obs: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        """d log p(a) / da at the particles x [B, K, D], log p(a) = Q(s, a) + sum_k log(1 - u_k^2).
+
+        Written out, with no graph, as autograd's backward of log p computes it, bit for bit: Q's
+        gradient plus the squashing term's, -2u / (1 - u^2 + eps) / half_range, in autograd's order
+        of operations (tests/test_performance_invariants.py).
+        """
+        with torch.no_grad():
+            unit = (x - self.center) / self.half_range
+            squash_grad = torch.ones_like(unit).div_(1 - unit ** 2 + SQUASH_EPS).neg_().mul_(2 * unit) / self.half_range
+            return self.q_gradient(obs, x) + squash_grad
+
+    def q_gradient(self, obs: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        """dQ(s, a) / da at the particles x [B, K, D], from the Q network's input gradient."""
+        inputs = torch.cat([obs.unsqueeze(1).expand(-1, x.shape[1], -1), x], -1)
+        return input_gradient(self.q_net, inputs)[..., self.obs_dim:]
+
     def svgd_direction(self, obs: torch.Tensor, fixed: torch.Tensor, updated: torch.Tensor) -> torch.Tensor:
         """Stein variational direction phi at the updated particles [B, Ky, D], from the fixed ones."""
-        with torch.enable_grad():
-            x = fixed.clone().requires_grad_(True)
-            unit = (x - self.center) / self.half_range
-            log_p = self.q_value(self.q_net, obs, x) + torch.log(1 - unit ** 2 + SQUASH_EPS).sum(-1)
-            (grad_log_p,) = torch.autograd.grad(log_p.sum(), x)                 # [B, Kx, D]
+        grad_log_p = self.log_density_gradient(obs, fixed)                        # [B, Kx, D]
         kernel, kernel_grad = rbf_kernel(fixed, updated.detach())
         attraction = kernel.unsqueeze(-1) * grad_log_p.unsqueeze(2)             # [B, Kx, Ky, D]
         return (attraction + kernel_grad).mean(dim=1)

@@ -14,8 +14,9 @@ from torch.nn import functional as F
 from aectl.config import RunConfig
 from aectl.runner import (BimodalEpisodes, Evaluator, GymEpisodes, PendulumEpisodes, evaluation_episodes,
                           flushing_denormals, run)
+from agents.ascent import ascend_q
 from agents.mixture import MixturePolicyHead
-from agents.networks import FusedAdam, LateFusionQ, mlp, soft_update
+from agents.networks import FusedAdam, LateFusionQ, input_gradient, mlp, soft_update
 from agents.replay import ReplayBuffer
 from envs.vector_pendulum import VectorPendulum
 
@@ -236,6 +237,90 @@ def test_late_fusion_of_actions_is_the_forward_at_fixed_states():
         (g_plain,) = torch.autograd.grad(q(features, b_var).sum(), b_var)
         assert torch.equal(g_fast, g_plain)
 
+
+
+@pytest.mark.parametrize("action_dim, shape", [(1, (32, 30)), (6, (32, 30)), (1, (32,)), (6, (32,))])
+def test_late_fusion_action_gradient_is_autograds(action_dim, shape):
+    torch.manual_seed(4)
+    q = LateFusionQ(200, action_dim)
+    q.fuse.weight.data *= 3        # many pre-activations on both sides of 0 (the ReLU's mask)
+    features, actions = torch.relu(torch.randn(shape[0], 200)), torch.rand(*shape, action_dim) * 4 - 2
+    actions.view(-1, action_dim)[0] = float("nan")     # NaN passes through both the same way
+    values = q.of_actions(features)
+    a_var = actions.clone().requires_grad_(True)
+    (expected,) = torch.autograd.grad(values(a_var).sum(), a_var)
+    assert bits(values.action_gradient(actions).numpy()) == bits(expected.numpy())
+
+
+@pytest.mark.parametrize("action_dim", [1, 6])
+def test_gradient_ascent_with_the_late_fusion_gradient_is_ascent_with_autograds(action_dim):
+    torch.manual_seed(5)
+    q, features = LateFusionQ(200, action_dim), torch.relu(torch.randn(32, 200))
+    q.fuse.weight.data *= 3
+    low, high = -torch.ones(action_dim), torch.ones(action_dim)
+    start = torch.rand(32, 30, action_dim) * 2 - 1
+    values = q.of_actions(features)
+    fast = ascend_q(values, start, low, high, steps=10, lr=0.1, tol=1e-4)
+    plain = ascend_q(lambda a: values(a), start, low, high, steps=10, lr=0.1, tol=1e-4)  # no gradient of its own
+    assert not torch.equal(fast, start) and bits(fast.numpy()) == bits(plain.numpy())
+
+
+@pytest.mark.parametrize("shape", [(32, 15), (32,)])
+def test_mlp_input_gradient_is_autograds(shape):
+    torch.manual_seed(6)
+    net = mlp(4, 1)
+    inputs = torch.randn(*shape, 4) * 3
+    inputs.view(-1, 4)[0, 1] = float("nan")
+    x = inputs.clone().requires_grad_(True)
+    (expected,) = torch.autograd.grad(net(x).sum(), x)
+    assert bits(input_gradient(net, inputs).numpy()) == bits(expected.numpy())
+    with pytest.raises(ValueError, match="single output"):
+        input_gradient(mlp(4, 2), inputs)
+
+
+def sql_agent(seed=7):
+    from agents.sql import SoftQLearning, SoftQParams
+    torch.manual_seed(seed)
+    box = gym.spaces.Box(-2.0, 2.0, shape=(2,))
+    return SoftQLearning(gym.spaces.Box(-1.0, 1.0, shape=(3,)), box, SoftQParams(), np.random.default_rng(0))
+
+
+def test_soft_q_log_density_gradient_is_autograds():
+    from agents.sql import SQUASH_EPS
+    agent, obs = sql_agent(), torch.randn(32, 3)
+    particles = torch.rand(32, 15, 2) * 3.8 - 1.9
+    x = particles.clone().requires_grad_(True)
+    unit = (x - agent.center) / agent.half_range
+    log_p = agent.q_value(agent.q_net, obs, x) + torch.log(1 - unit ** 2 + SQUASH_EPS).sum(-1)
+    (expected,) = torch.autograd.grad(log_p.sum(), x)
+    assert bits(agent.log_density_gradient(obs, particles).numpy()) == bits(expected.numpy())
+
+
+def test_soft_q_sampler_update_moves_as_one_pass_over_all_particles():
+    """The updated and the fixed particles run the sampler apart (only the former with a graph):
+    the particles are bitwise those of one pass over all of them, and the sampler's gradients
+    are those of the one-pass update up to the order of the sums in its backward pass."""
+    fast, plain, obs = sql_agent(), sql_agent(), torch.randn(32, 3)
+    torch.manual_seed(8)
+    with torch.no_grad():
+        expected_particles = plain.sample(obs, 30)
+    seen = {}
+    svgd_direction = fast.svgd_direction
+    fast.svgd_direction = lambda o, fixed, updated: seen.update(fixed=fixed, updated=updated) or svgd_direction(o, fixed, updated)
+    fast.sampler_optimizer.step = lambda: None     # keep the gradients, leave the weights
+    torch.manual_seed(8)
+    fast.update_sampler(obs)
+    k = fast.num_updated
+    assert bits(seen["updated"].detach().numpy()) == bits(expected_particles[:, :k].numpy())
+    assert bits(seen["fixed"].numpy()) == bits(expected_particles[:, k:].numpy())
+    # The one-pass update, written out: every particle through the sampler with a graph.
+    torch.manual_seed(8)
+    particles = plain.sample(obs, 30)
+    direction = plain.svgd_direction(obs, particles[:, k:].detach(), particles[:, :k])
+    (-(particles[:, :k] * direction).sum(-1).mean()).backward()
+    for p_fast, p_plain in zip(fast.sampler.parameters(), plain.sampler.parameters()):
+        assert not torch.equal(p_plain.grad, torch.zeros_like(p_plain.grad))
+        assert (p_fast.grad - p_plain.grad).abs().max() <= 1e-5 * p_plain.grad.abs().max()
 
 MALLOC_SCRIPT = """
 import ctypes, ctypes.util, sys, torch
