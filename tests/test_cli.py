@@ -366,6 +366,25 @@ def test_status_watch_refreshes_until_ctrl_c(tmp_path):
     assert len(printouts()) >= 3
 
 
+def test_ctrl_c_ends_a_watch_between_refreshes_never_inside_one():
+    import threading
+
+    from aectl.commands.status import CtrlC
+
+    before = signal.getsignal(signal.SIGINT)
+    with CtrlC() as ctrl_c:
+        os.kill(os.getpid(), signal.SIGINT)   # during a refresh: noted, nothing interrupted
+        assert ctrl_c.pressed
+        started = time.monotonic()
+        ctrl_c.wait(60)                        # the wait that follows ends at once
+        assert time.monotonic() - started < 30
+    assert signal.getsignal(signal.SIGINT) is before
+    with CtrlC() as ctrl_c:                    # during the wait: it ends the wait
+        threading.Timer(0.3, os.kill, (os.getpid(), signal.SIGINT)).start()
+        started = time.monotonic()
+        ctrl_c.wait(60)
+        assert ctrl_c.pressed and time.monotonic() - started < 30
+
 def _finish_all(url: str, outcomes: dict[int, str]) -> None:
     """Claim every job and end it as 'done', 'diverged' or 'failed' (no training)."""
     from aectl import queue

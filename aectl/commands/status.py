@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import datetime
 import json
+import signal
 import sys
 import time
 from typing import Annotated, Optional
@@ -108,20 +109,59 @@ def _rows(snapshot: dict) -> list[list]:
 def _watch(engine, sweep: str | None, interval: float) -> None:
     """Refresh until Ctrl-C: a rich Live view on a terminal, one printout per interval otherwise."""
     try:
-        if sys.stdout.isatty():
-            _watch_live(engine, sweep, interval)
-        else:
-            while True:
+        with CtrlC() as ctrl_c:
+            if sys.stdout.isatty():
+                _watch_live(engine, sweep, interval, ctrl_c)
+                return
+            while not ctrl_c.pressed:
                 stamp = datetime.datetime.now().isoformat(sep=" ", timespec="seconds")
                 print(f"-- {stamp} (every {interval:g} s, Ctrl-C to stop)")
                 print_status(read_status(engine, sweep), sweep)
                 print(flush=True)
-                time.sleep(interval)
-    except KeyboardInterrupt:
+                ctrl_c.wait(interval)
+    except KeyboardInterrupt:  # a second Ctrl-C while the handler was being restored
         return
 
 
-def _watch_live(engine, sweep: str | None, interval: float) -> None:
+class CtrlC:
+    """Ctrl-C (SIGINT) ends a watch between two refreshes, never inside one.
+
+    A KeyboardInterrupt raised at an arbitrary point can land inside the database driver or the
+    connection pool, where a library may hold a lock or catch it; here the handler only notes
+    the request, and interrupts nothing but the wait between refreshes."""
+
+    class _WaitOver(KeyboardInterrupt):
+        pass
+
+    def __init__(self):
+        self.pressed = False
+        self._waiting = False
+
+    def __enter__(self) -> "CtrlC":
+        self._previous = signal.signal(signal.SIGINT, self._handle)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        signal.signal(signal.SIGINT, self._previous)
+
+    def _handle(self, signum, frame) -> None:
+        self.pressed = True
+        if self._waiting:
+            raise self._WaitOver
+
+    def wait(self, seconds: float) -> None:
+        """Sleep, or return at once when Ctrl-C was pressed, before or during the sleep."""
+        self._waiting = True
+        try:
+            if not self.pressed:
+                time.sleep(seconds)
+        except self._WaitOver:
+            pass
+        finally:
+            self._waiting = False
+
+
+def _watch_live(engine, sweep: str | None, interval: float, ctrl_c: CtrlC) -> None:
     from rich.console import Group
     from rich.live import Live
     from rich.table import Table
@@ -141,7 +181,9 @@ def _watch_live(engine, sweep: str | None, interval: float) -> None:
 
     with Live(view(), auto_refresh=False) as live:
         while True:
-            time.sleep(interval)
+            ctrl_c.wait(interval)
+            if ctrl_c.pressed:
+                return
             live.update(view(), refresh=True)
 
 
