@@ -21,7 +21,8 @@ import numpy as np
 import torch
 from torch.nn import functional as F
 
-from agents.networks import LateFusionQ, adam, mlp, soft_update
+from agents.ascent import autograd_gradient
+from agents.networks import LateFusionQ, adam, input_gradient, mlp, soft_update
 from agents.replay import ReplayBuffer
 from envs.vector_pendulum import VectorPendulum
 
@@ -120,6 +121,20 @@ def main(argv=None) -> None:
     with torch.no_grad():
         rows.append(("late-fusion Q of 30 actions per state, no grad",
                      *interleaved(lambda: sliced_late_fusion(q, features, samples), lambda: q(features, samples), n)))
+
+    # dQ/da of 10 actions per state (one Actor-Expert+ ascent step on Bimodal), and of an MLP's
+    # input (Soft Q-learning's SVGD: 15 particles per state): autograd vs written out.
+    values, ascent_actions = q.of_actions(features), torch.randn(32, 10, 1)
+    rows.append(("late-fusion dQ/da, 10 actions per state",
+                 *interleaved(lambda: autograd_gradient(values, ascent_actions),
+                              lambda: values.action_gradient(ascent_actions), n)))
+    soft_q, particles = mlp(2, 1), torch.randn(32, 15, 2)
+
+    def mlp_autograd():
+        x = particles.clone().requires_grad_(True)
+        return torch.autograd.grad(soft_q(x).sum(), x)[0]
+    rows.append(("MLP input gradient, 15 particles per state",
+                 *interleaved(mlp_autograd, lambda: input_gradient(soft_q, particles), n)))
 
     # Soft update of a 200-200 network pair, and one Adam step.
     online, target = mlp(17, 6), mlp(17, 6)
