@@ -174,7 +174,9 @@ class SoftQLearning(Agent):
         """
         with torch.no_grad():
             unit = (x - self.center) / self.half_range
-            squash_grad = torch.ones_like(unit).div_(1 - unit ** 2 + SQUASH_EPS).neg_().mul_(2 * unit) / self.half_range
+            # d/da log(1 - u^2 + eps) = (1 / (1 - u^2 + eps)) * -1 * 2u / half_range, in this order
+            reciprocal = torch.ones_like(unit).div_(1 - unit ** 2 + SQUASH_EPS)
+            squash_grad = reciprocal.neg_().mul_(2 * unit) / self.half_range
             return self.q_gradient(obs, x) + squash_grad
 
     def q_gradient(self, obs: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
