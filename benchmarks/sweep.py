@@ -1,8 +1,9 @@
 """Does a sweep scale over the cores, and how long would the whole Bimodal chapter take?
 
-    python benchmarks/sweep.py                 # scaling (16 jobs) and projection (5 runs per class)
-    python benchmarks/sweep.py --quick         # 8 jobs; 1 run per class
-    python benchmarks/sweep.py --per-class 20  # a larger measured part
+    python benchmarks/sweep.py                 # scaling (16 jobs), shared training, projection
+    python benchmarks/sweep.py --quick         # 8 jobs; a smaller part of the chapter
+    python benchmarks/sweep.py --skip-scaling --skip-sharing              # the projection only
+    python benchmarks/sweep.py --projection classes --per-class 20       # the older projection
     python benchmarks/sweep.py --skip-projection --jobs 32 --rounds 2
     python benchmarks/sweep.py --skip-scaling --skip-projection   # shared training only
 
@@ -14,7 +15,12 @@ databases hold bitwise the same scores (a run never depends on what else ran bes
 
 **Projection.** Every preset named ``bimodal-*.toml`` is expanded with aectl's own sweep loader;
 the union of their jobs (configurations shared by several presets run once) is the Bimodal
-chapter at thesis scale. Jobs are grouped into cost classes: agent plus every parameter that is
+chapter at thesis scale. By default (``--projection part``) a part of it runs for real:
+``aectl sweep create bimodal-chapter --runs 1 --grid-stride 2`` (``--part-stride``; 304 jobs, every
+variant, both halves of each sample/mean pair, so that shared training counts) and ``aectl
+worker --procs 2``; each agent's mean time per job, times its jobs in the chapter, summed, divided
+by the two cores and by the part's efficiency (below), projects the chapter's wall time. With
+``--projection classes``, jobs are grouped into cost classes: agent plus every parameter that is
 not a learning rate (learning rates change only how long diverging runs last). From each class
 ``--per-class`` configurations are drawn at random (seeded) and run, seed 0, as one sweep by
 ``aectl worker --procs 2`` (``--projection-procs``); the mean wall time of a run of each class,
@@ -244,6 +250,39 @@ def projection(work: Path, per_class: int, seed: int, procs: int) -> dict:
             "efficiency": efficiency, "hours_ideal": hours, "hours": hours / efficiency}
 
 
+def part(work: Path, stride: int, procs: int) -> dict:
+    """The chapter at one run per setting and a coarser grid (``aectl sweep create bimodal-chapter
+    --runs 1 --grid-stride N``: every variant, both halves of each sample/mean pair, so shared
+    training counts as it would), run for real; each agent's mean time per job times its jobs in
+    the whole chapter projects the chapter. A coarse grid keeps a different share of each
+    variant's grid, hence the scaling per agent rather than per job."""
+    configs, jobs, presets = chapter()
+    chapter_jobs = collections.Counter(configs[cid].agent for cid, _ in jobs)
+    url = f"sqlite:///{work / 'part.db'}"
+    aectl("sweep", "create", "bimodal-chapter", "--runs", "1", "--grid-stride", str(stride), "--db", url, cwd=work)
+    print(f"  bimodal-chapter --runs 1 --grid-stride {stride}, worker --procs {procs}, load {load()} ...",
+          flush=True)
+    wall = aectl("worker", "--procs", str(procs), "--db", url, "--checkpoint-every", "0", cwd=work)
+    done = {key: r for key, r in results(url).items() if r["state"] == "done"}
+    times = collections.defaultdict(list)   # agent -> seconds per job (a shared pair splits its time)
+    for (cid, _), r in done.items():
+        times[configs[cid].agent].append(r["wall"])
+    rows = []
+    for agent, agent_times in times.items():
+        mean = sum(agent_times) / len(agent_times)
+        rows.append({"agent": agent, "measured": len(agent_times), "mean_job_s": mean,
+                     "chapter_jobs": chapter_jobs[agent], "core_h": chapter_jobs[agent] * mean / 3600})
+    rows.sort(key=lambda r: -r["core_h"])
+    inside = sum(r["wall"] for r in done.values())
+    efficiency = (inside / procs) / wall  # 1.0: no time outside runs (start-up, queue)
+    core_h = sum(r["core_h"] for r in rows)
+    missing = sorted(set(chapter_jobs) - set(times))
+    return {"presets": presets, "configs": len(configs), "jobs": len(jobs), "rows": rows, "procs": procs,
+            "stride": stride, "measured_jobs": len(done), "diverged": sum(bool(r["diverged"]) for r in done.values()),
+            "wall_s": wall, "inside_s": inside, "efficiency": efficiency, "core_h": core_h,
+            "hours": core_h / CORES / efficiency, "unmeasured_agents": missing}
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -259,6 +298,11 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--sharing-stride", type=int, default=3,
                         help="grid stride of the shared-training sweep (3: 54 jobs; quick 7)")
     parser.add_argument("--skip-projection", action="store_true")
+    parser.add_argument("--projection", choices=("part", "classes"), default="part",
+                        help="part: the chapter on a coarser grid, run for real (default); "
+                             "classes: --per-class runs of each cost class")
+    parser.add_argument("--part-stride", type=int, default=2,
+                        help="grid stride of the measured part (2: 304 jobs, about 5 min on 2 cores; quick 4)")
     parser.add_argument("--keep", type=Path, help="keep the databases in this folder")
     parser.add_argument("--json", type=Path, help="also write the numbers to this file")
     args = parser.parse_args(argv)
@@ -289,7 +333,24 @@ def main(argv: list[str] | None = None) -> None:
             print(f"| {h['jobs']} | {h['shared_s']:.1f} s | {h['separate_s']:.1f} s | {h['speedup']:.2f}x | "
                   f"{'yes' if h['identical'] else 'NO'} |")
             print()
-        if not args.skip_projection:
+        if not args.skip_projection and args.projection == "part":
+            print("Projection: the Bimodal chapter (every bimodal-*.toml preset) at thesis scale, "
+                  "from a part of it run for real")
+            out["projection"] = p = part(work, 4 if args.quick else args.part_stride, args.projection_procs)
+            print()
+            print("| agent | jobs measured | s per job | jobs in the chapter | core-hours |\n|---|---:|---:|---:|---:|")
+            for r in p["rows"]:
+                print(f"| {r['agent']} | {r['measured']} | {r['mean_job_s']:.2f} | {r['chapter_jobs']:,} | "
+                      f"{r['core_h']:.2f} |")
+            print(f"| all | {p['measured_jobs']} | | {p['jobs']:,} | {p['core_h']:.1f} |")
+            print()
+            print(f"Measured: {p['measured_jobs']} jobs ({p['diverged']} diverged) in {p['wall_s']:.1f} s with "
+                  f"--procs {p['procs']} ({p['inside_s']:.1f} s inside runs; efficiency {p['efficiency']:.3f}).")
+            if p["unmeasured_agents"]:
+                print(f"Not in the measured part (grid too coarse), left out: {', '.join(p['unmeasured_agents'])}")
+            print(f"Projected: {p['core_h']:.1f} core-hours, {p['hours']:.1f} h on {CORES} cores at the measured "
+                  f"efficiency (target <= {TARGET_HOURS:.0f} h).")
+        if not args.skip_projection and args.projection == "classes":
             print("Projection: the Bimodal chapter (every bimodal-*.toml preset) at thesis scale")
             out["projection"] = p = projection(work, args.per_class or (1 if args.quick else 5), args.seed,
                                                args.projection_procs)
