@@ -18,6 +18,7 @@ each run slower (how much depends on the machine), and runs that diverge end ear
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import os
 import platform
@@ -137,10 +138,31 @@ def default_cache_path() -> Path:
 
 
 def machine_key() -> str:
-    """What a measurement is valid for: this host, its processor, and this version of aectl and torch."""
+    """What a measurement is valid for: this host, its processor, this aectl (its version and its
+    code: an editable install changes without a new version) and this torch."""
     import torch
 
-    return f"{platform.node()}|{platform.machine()}|{platform.processor()}|{os.cpu_count()}|aectl {__version__}|torch {torch.__version__}"
+    return (f"{host_key()}|aectl {__version__} {code_fingerprint()}|torch {torch.__version__}")
+
+
+def host_key() -> str:
+    return f"{platform.node()}|{platform.machine()}|{platform.processor()}|{os.cpu_count()}"
+
+
+def code_fingerprint() -> str:
+    """A hash of the source of everything a run executes (aectl, agents, envs)."""
+    import agents
+    import envs
+
+    import aectl
+
+    digest = hashlib.sha256()
+    for package in (aectl, agents, envs):
+        root = Path(package.__file__).parent
+        for path in sorted(root.rglob("*.py")):
+            digest.update(path.relative_to(root.parent).as_posix().encode())
+            digest.update(path.read_bytes())
+    return digest.hexdigest()[:12]
 
 
 class CostCache:
@@ -175,6 +197,9 @@ class CostCache:
         except (OSError, ValueError):
             stored = {}
         stored = stored if isinstance(stored, dict) else {}
+        # Measurements of this host with other code or another torch describe nothing that runs here now.
+        host = host_key() + "|"
+        stored = {key: value for key, value in stored.items() if not key.startswith(host)}
         stored[self.machine] = {kind: dataclasses.asdict(cost) for kind, cost in sorted(self.costs.items())}
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)

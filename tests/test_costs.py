@@ -123,6 +123,36 @@ def test_the_cache_keeps_measurements_per_machine_and_survives_a_bad_file(tmp_pa
     assert costs.hours_text(3.4 * 3600) == "3.4 h" and costs.hours_text(3 * 86400) == "3.0 days"
 
 
+def test_measurements_of_other_code_on_this_host_are_measured_again_and_dropped(tmp_path, monkeypatch):
+    path = tmp_path / "costs.json"
+    config = RunConfig.build("ddpg", "Bimodal")
+    elsewhere = {"another host|x86_64|x|2|aectl 0 abc|torch 2": {"k": {}}}
+    path.write_text(json.dumps(elsewhere))
+    cache = CostCache(path)
+    cache.get(config)
+    cache.save()
+    monkeypatch.setattr(costs, "code_fingerprint", lambda: "edited-code")   # the source changed
+    edited = CostCache(path)
+    assert edited.missing([config]) == 1
+    edited.get(config)
+    edited.save()
+    stored = json.loads(path.read_text())
+    assert set(stored) == {*elsewhere, edited.machine} and "edited-code" in edited.machine
+
+
+def test_the_code_fingerprint_follows_the_source(tmp_path, monkeypatch):
+    import agents
+
+    first = costs.code_fingerprint()
+    assert first == costs.code_fingerprint() and len(first) == 12
+    copy = tmp_path / "agents"
+    shutil.copytree(Path(agents.__file__).parent, copy)
+    monkeypatch.setattr(agents, "__file__", str(copy / "__init__.py"))
+    assert costs.code_fingerprint() == first          # the same source elsewhere: the same code
+    (copy / "ddpg.py").write_text((copy / "ddpg.py").read_text() + "\n# edited\n")
+    assert costs.code_fingerprint() != first
+
+
 def run_cli(*args, cache_dir: Path) -> subprocess.CompletedProcess:
     env = {**os.environ, "AECTL_CACHE_DIR": str(cache_dir)}
     env.pop("AECTL_DB", None)
