@@ -87,17 +87,23 @@ class LateFusionQ(nn.Module):
 
     def fused(self, state_part: torch.Tensor, w_action: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """relu(W_s f + b + W_a a) -> 1, from the state part W_s f + b."""
+        pre_activation = self.pre_activation(state_part, w_action, actions)
+        # Without gradients the pre-activation is a buffer of this call's own: rectify it in place.
+        hidden = F.relu(pre_activation) if torch.is_grad_enabled() else pre_activation.relu_()
+        return F.linear(hidden, self.out.weight, self.out.bias).squeeze(-1)
+
+    @staticmethod
+    def pre_activation(state_part: torch.Tensor, w_action: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """W_s f + b + W_a a from the state part, broadcast over a sample dimension of ``actions``."""
         action_part = F.linear(actions, w_action)
         per_state = actions.dim() == state_part.dim() + 1
         if per_state:
             state_part = state_part.unsqueeze(-2)
         if not torch.is_grad_enabled() and action_part.shape[:-1 - per_state] == state_part.shape[:-1 - per_state]:
-            # Nothing differentiates through this: add and rectify in place, sparing two buffers
-            # of [B, N, 200] (addition commutes bit for bit, so the values are the same).
-            hidden = action_part.add_(state_part).relu_()
-        else:
-            hidden = F.relu(state_part + action_part)
-        return F.linear(hidden, self.out.weight, self.out.bias).squeeze(-1)
+            # Nothing differentiates through this: add in place, sparing a buffer of [B, N, 200]
+            # (addition commutes bit for bit, so the values are the same).
+            return action_part.add_(state_part)
+        return state_part + action_part
 
 
 class ActionValues:
@@ -122,8 +128,7 @@ class ActionValues:
     @torch.no_grad()
     def action_gradient(self, actions: torch.Tensor) -> torch.Tensor:
         """dQ(s, a)/da for every action, shaped as ``actions``."""
-        state_part = self.state_part.unsqueeze(-2) if actions.dim() == self.state_part.dim() + 1 else self.state_part
-        pre_activation = F.linear(actions, self.w_action).add_(state_part)
+        pre_activation = self.head.pre_activation(self.state_part, self.w_action, actions)
         # ReLU's backward, autograd's own kernel: the output row where the input is > 0, else 0.
         out_row = self.head.out.weight[0].expand_as(pre_activation)
         passed = torch.ops.aten.threshold_backward(out_row, pre_activation, 0)

@@ -101,11 +101,16 @@ class SoftQLearning(Agent):
 
     # -- networks ------------------------------------------------------------------------------------
     @staticmethod
-    def q_value(net, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
-        """Q(s, a) for actions [B, D] -> [B], or [B, N, D] -> [B, N]."""
+    def q_inputs(obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """concat(s, a) for actions [B, D], or [B, N, D] (each state repeated for its N actions)."""
         if actions.dim() == 3:
             obs = obs.unsqueeze(1).expand(-1, actions.shape[1], -1)
-        return net(torch.cat([obs, actions], -1)).squeeze(-1)
+        return torch.cat([obs, actions], -1)
+
+    @classmethod
+    def q_value(cls, net, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """Q(s, a) for actions [B, D] -> [B], or [B, N, D] -> [B, N]."""
+        return net(cls.q_inputs(obs, actions)).squeeze(-1)
 
     def sample(self, obs: torch.Tensor, n: int | None = None) -> torch.Tensor:
         """Sampler outputs: one per state [B, D], or n per state [B, n, D]."""
@@ -181,8 +186,7 @@ class SoftQLearning(Agent):
 
     def q_gradient(self, obs: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
         """dQ(s, a) / da at the particles x [B, K, D], from the Q network's input gradient."""
-        inputs = torch.cat([obs.unsqueeze(1).expand(-1, x.shape[1], -1), x], -1)
-        return input_gradient(self.q_net, inputs)[..., self.obs_dim:]
+        return input_gradient(self.q_net, self.q_inputs(obs, x))[..., self.obs_dim:]
 
     def svgd_direction(self, obs: torch.Tensor, fixed: torch.Tensor, updated: torch.Tensor) -> torch.Tensor:
         """Stein variational direction phi at the updated particles [B, Ky, D], from the fixed ones."""
