@@ -1,9 +1,9 @@
 """A state-conditioned diagonal Gaussian mixture policy, in plain tensor operations.
 
 For each state the head outputs K components: mean = tanh(.) scaled to the action box,
-std = exp(s * tanh(.)) (so std lies in [e^-s, e^s]) and weights = softmax(tanh(.)). Sampling picks a
-component by weight, draws from it and clips to the box; the greedy action is the mean of the
-heaviest component.
+std = exp(s * tanh(.)) (so std lies in [e^-s, e^s]) and weights = softmax(tanh(.)), all three
+read from one output layer. Sampling picks a component by weight, draws from it and clips to the
+box; the greedy action is the mean of the heaviest component.
 """
 
 from __future__ import annotations
@@ -22,21 +22,34 @@ LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
 
 @dataclass
 class GaussianMixture:
-    """A batch of mixtures: weights [B, K], means and stds [B, K, D], box bounds [D]."""
+    """A batch of mixtures: weights [B, K], means and stds [B, K, D], box bounds [D].
+
+    ``log_weights`` and ``log_stds``: given by a policy head that computes them on the way to the
+    weights and stds (log_softmax, s tanh), they are used as they are, exact where the log of the
+    rounded weights and stds is not, and two operations fewer in the log-likelihood.
+    """
 
     weights: torch.Tensor
     means: torch.Tensor
     stds: torch.Tensor
     low: torch.Tensor
     high: torch.Tensor
+    log_weights: torch.Tensor | None = None
+    log_stds: torch.Tensor | None = None
+
+    def log_std(self) -> torch.Tensor:
+        """log sigma, [B, K, D]."""
+        return torch.log(self.stds) if self.log_stds is None else self.log_stds
 
     def log_prob(self, actions: torch.Tensor) -> torch.Tensor:
-        """log pi(a | s) for actions [B, N, D] (N actions per state), returning [B, N]."""
-        x = actions.unsqueeze(-2)                                   # [B, N, 1, D]
-        means, stds = self.means.unsqueeze(-3), self.stds.unsqueeze(-3)  # [B, 1, K, D]
-        per_dim = -0.5 * ((x - means) / stds) ** 2 - torch.log(stds) - LOG_SQRT_2PI
-        per_component = per_dim.sum(-1) + torch.log(self.weights).unsqueeze(-2)  # [B, N, K]
-        return torch.logsumexp(per_component, dim=-1)
+        """log pi(a | s) for actions [B, N, D] (N actions per state), returning [B, N]:
+        logsumexp over k of log w_k - sum over d of (z_d^2 / 2 + log sigma_kd), minus D log sqrt(2 pi),
+        with z = (a - mu_k) / sigma_k."""
+        log_weights = torch.log(self.weights) if self.log_weights is None else self.log_weights
+        z = (actions.unsqueeze(-2) - self.means.unsqueeze(-3)) / self.stds.unsqueeze(-3)   # [B, N, K, D]
+        spread = torch.addcmul(self.log_std().unsqueeze(-3), z, z, value=0.5).sum(-1)      # [B, N, K]
+        per_component = log_weights.unsqueeze(-2) - spread
+        return torch.logsumexp(per_component, dim=-1) - actions.shape[-1] * LOG_SQRT_2PI
 
     def sample(self, n: int) -> torch.Tensor:
         """n actions per state, [B, n, D], clipped to the action box."""
@@ -44,17 +57,21 @@ class GaussianMixture:
         index = component.unsqueeze(-1).expand(-1, -1, self.means.shape[-1])  # [B, n, D]
         means = self.means.gather(1, index)
         stds = self.stds.gather(1, index)
-        actions = means + stds * torch.randn_like(means)
-        return torch.maximum(torch.minimum(actions, self.high), self.low)
+        return torch.clamp(means + stds * torch.randn_like(means), self.low, self.high)
 
     def greedy(self) -> torch.Tensor:
-        """The mean of the component with the highest weight, [B, D]."""
-        heaviest = self.weights.argmax(dim=-1)
+        """The mean of the component with the highest weight, [B, D] (by log-weight where given:
+        the same order, without ties that rounding the exponentials can make)."""
+        heaviest = (self.weights if self.log_weights is None else self.log_weights).argmax(dim=-1)
         return self.means[torch.arange(self.means.shape[0]), heaviest]
 
 
 class MixturePolicyHead(nn.Module):
-    """features -> FC 200 -> ReLU -> (means, log-std, weight logits) of a K-component mixture."""
+    """features -> FC 200 -> ReLU -> FC (2KD + K) -> tanh -> the K means, log-stds and weight logits.
+
+    The three heads are one output layer: one product and one tanh where three of each cost more
+    than their arithmetic (their backward passes too), the same functions of the hidden layer.
+    """
 
     def __init__(self, feature_dim: int, low: torch.Tensor, high: torch.Tensor,
                  num_components: int = 2, std_scale: float = 1.0, hidden: int = HIDDEN):
@@ -66,34 +83,30 @@ class MixturePolicyHead(nn.Module):
         self.register_buffer("center", (high + low) / 2)
         self.register_buffer("half_range", (high - low) / 2)
         self.fc = hidden_layer(feature_dim, hidden)
-        self.mean = output_layer(hidden, self.k * self.d)
-        self.log_std = output_layer(hidden, self.k * self.d)
-        self.logits = output_layer(hidden, self.k)
+        self.out = output_layer(hidden, 2 * self.k * self.d + self.k)  # means | log-stds | logits
+        self.split_sizes = [self.k * self.d, self.k * self.d, self.k]
 
     def forward(self, features: torch.Tensor) -> GaussianMixture:
-        h = self.hidden(features)
-        # Keep this order (means, stds, weights): autograd sums the three gradients reaching h in
-        # the order the branches were built, and a different order changes the sum's last bits.
-        means = self.means(h)
-        stds = torch.exp(self.std_scale * torch.tanh(F.linear(h, self.log_std.weight, self.log_std.bias)))
-        return GaussianMixture(self.weights(h), means, stds.view(self.means_shape(h)), self.low, self.high)
+        raw_means, raw_log_stds, logits = self.heads(features)
+        shape = logits.shape[:-1] + (self.k, self.d)
+        log_stds = (raw_log_stds if self.std_scale == 1.0 else self.std_scale * raw_log_stds).view(shape)
+        log_weights = torch.log_softmax(logits, dim=-1)
+        return GaussianMixture(log_weights.exp(), self.means(raw_means, shape), log_stds.exp(),
+                               self.low, self.high, log_weights, log_stds)
 
     def greedy(self, features: torch.Tensor) -> torch.Tensor:
-        """``forward(features).greedy()``, the same numbers, without computing the stds it ignores."""
-        h = self.hidden(features)
-        means, heaviest = self.means(h), self.weights(h).argmax(dim=-1)
-        return means[torch.arange(means.shape[0]), heaviest]
+        """``forward(features).greedy()`` without what it does not need: the largest logit is the
+        largest weight (softmax keeps their order), and only the chosen mean is scaled to the box."""
+        raw_means, _, logits = self.heads(features)
+        raw_means = raw_means.view(logits.shape[:-1] + (self.k, self.d))
+        chosen = raw_means[torch.arange(logits.shape[0]), logits.argmax(dim=-1)]
+        return self.center + self.half_range * chosen
 
     # The layers are called through F.linear: nn.Module calls cost more than these small products.
-    def hidden(self, features: torch.Tensor) -> torch.Tensor:
-        return F.relu(F.linear(features, self.fc.weight, self.fc.bias))
+    def heads(self, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """tanh of the output layer, split into raw means [.., KD], raw log-stds [.., KD], logits [.., K]."""
+        h = F.relu(F.linear(features, self.fc.weight, self.fc.bias))
+        return torch.tanh(F.linear(h, self.out.weight, self.out.bias)).split(self.split_sizes, dim=-1)
 
-    def means_shape(self, h: torch.Tensor) -> tuple[int, ...]:
-        return h.shape[:-1] + (self.k, self.d)
-
-    def means(self, h: torch.Tensor) -> torch.Tensor:
-        raw = torch.tanh(F.linear(h, self.mean.weight, self.mean.bias)).view(self.means_shape(h))
-        return self.center + self.half_range * raw
-
-    def weights(self, h: torch.Tensor) -> torch.Tensor:
-        return torch.softmax(torch.tanh(F.linear(h, self.logits.weight, self.logits.bias)), dim=-1)
+    def means(self, raw: torch.Tensor, shape: tuple[int, ...]) -> torch.Tensor:
+        return self.center + self.half_range * raw.view(shape)

@@ -93,7 +93,8 @@ def _one_thread():
 
 
 class MatmulFlops:
-    """Counts the FLOPs of matrix products, forward and backward, while active (a context)."""
+    """Counts the FLOPs of matrix products, forward and backward, and every tensor operation
+    dispatched (views included), while active (a context)."""
 
     def __init__(self):
         from torch.utils._python_dispatch import TorchDispatchMode
@@ -105,12 +106,13 @@ class MatmulFlops:
             def __torch_dispatch__(self, func, types, args=(), kwargs=None):
                 kwargs = kwargs or {}
                 out = func(*args, **kwargs)
+                counter.ops += 1
                 formula = flop_registry.get(func._overloadpacket)
                 if formula is not None:
                     counter.flops += formula(*args, **kwargs, out_val=out)
                 return out
 
-        self.flops, self.mode = 0, Mode()
+        self.flops, self.ops, self.mode = 0, 0, Mode()
 
     def __enter__(self):
         self.mode.__enter__()
@@ -177,7 +179,7 @@ def measure_aectl(agent: str, env: str, steps_scale: float, repeats: int, traini
     environment.close()
     return {"steps": result.steps, "wall_s": wall, "run_steps_per_s": result.steps / wall,
             "diverged": result.diverged, "update_ms": 1e3 * statistics.median(blocks),
-            "flops": counter.flops, **train_only}
+            "flops": counter.flops, "ops": counter.ops, **train_only}
 
 
 def measure_peer(algorithm: str, steps: int, repeats: int, eval_every: int, eval_episodes: int) -> dict:
@@ -337,6 +339,9 @@ def main(argv: list[str] | None = None) -> None:
 
     print()
     print(main_table(cases, samples))
+    ratios = update_ratios(cases, samples)
+    if ratios:
+        print(f"\nActor-Expert's update against DDPG's (target: at most 1.5x): {ratios}")
     if len(trees) > 1:
         print()
         print(comparison_table(cases, samples, list(trees)))
@@ -378,6 +383,16 @@ def main_table(cases, samples) -> str:
     return "\n".join(rows)
 
 
+def update_ratios(cases, samples) -> str:
+    """Actor-Expert's median update time over DDPG's, per environment where both ran."""
+    parts = []
+    for env in dict.fromkeys(e for _, e in cases):
+        ae, ddpg = (median_of(samples.get(("aectl", a, env), []), "update_ms") for a in ("ae", "ddpg"))
+        if math.isfinite(ae / ddpg):
+            parts.append(f"{ae / ddpg:.2f}x {env}")
+    return ", ".join(parts)
+
+
 def comparison_table(cases, samples, names) -> str:
     """Run-steps/s and update ms of every measured tree, in the order given, the current one last."""
     order = [n for n in names if n != "aectl"] + ["aectl"]
@@ -386,10 +401,13 @@ def comparison_table(cases, samples, names) -> str:
     rows = [f"| agent | environment | metric | {head} | current vs {first} |",
             "|---|---|---|" + "---:|" * (len(order) + 1)]
     for agent, env in cases:
-        for metric, label, better_high in (("run_steps_per_s", "run-steps/s", True), ("update_ms", "update ms", False)):
+        for metric, label, better_high in (("run_steps_per_s", "run-steps/s", True), ("update_ms", "update ms", False),
+                                           ("ops", "tensor ops per update", False)):
             values = [median_of(samples.get((n, agent, env), []), metric) for n in order]
+            if metric == "ops" and any(math.isnan(v) for v in values):
+                continue  # trees measured before the count existed
             gain = values[-1] / values[0] if better_high else values[0] / values[-1]
-            cells = [fmt(v, ".0f" if better_high else ".2f") for v in values]
+            cells = [fmt(v, ".0f" if metric != "update_ms" else ".2f") for v in values]
             rows.append(f"| {agent} | {env} | {label} | " + " | ".join(cells) + f" | {fmt(gain, '.2f')}x |")
     return "\n".join(rows)
 

@@ -62,12 +62,43 @@ def test_mixture_samples_follow_weights_and_stay_in_bounds():
 def test_policy_head_bounds_std_and_means(std_scale):
     torch.manual_seed(1)
     head = MixturePolicyHead(4, LOW, HIGH, num_components=2, std_scale=std_scale)
-    for layer in (head.fc, head.mean, head.log_std):  # make the pre-activations huge
+    for layer in (head.fc, head.out):  # make the pre-activations huge
         torch.nn.init.normal_(layer.weight, std=50.0)
     mix = head(torch.randn(64, 4) * 10)
     assert mix.stds.min() >= math.exp(-std_scale) - 1e-6 and mix.stds.max() <= math.exp(std_scale) + 1e-5
     assert (mix.means.abs() <= HIGH + 1e-6).all()
     torch.testing.assert_close(mix.weights.sum(-1), torch.ones(64))
+
+
+def test_policy_head_reads_means_log_stds_and_logits_from_one_output_layer():
+    head = MixturePolicyHead(4, LOW, HIGH, num_components=3, std_scale=2.0)
+    k, d = 3, 2
+    bias = torch.linspace(-1.5, 1.5, 2 * k * d + k)
+    with torch.no_grad():  # the output depends on the bias alone
+        head.out.weight.zero_()
+        head.out.bias.copy_(bias)
+    mix = head(torch.randn(6, 4))
+    raw = torch.tanh(bias)
+    center, half_range = (HIGH + LOW) / 2, (HIGH - LOW) / 2
+    torch.testing.assert_close(mix.means[0], center + half_range * raw[:k * d].view(k, d))
+    torch.testing.assert_close(mix.stds[0], torch.exp(2.0 * raw[k * d:2 * k * d]).view(k, d))
+    torch.testing.assert_close(mix.weights[0], torch.softmax(raw[2 * k * d:], -1))
+    # The logs the head hands over are those of the weights and stds, exactly as computed.
+    torch.testing.assert_close(mix.log_stds, torch.log(mix.stds))
+    torch.testing.assert_close(mix.log_weights, torch.log(mix.weights))
+
+
+def test_mixture_log_prob_from_the_heads_logs_equals_the_plain_one():
+    torch.manual_seed(3)
+    low, high = LOW.double(), HIGH.double()  # float64: the two differ by rounding alone
+    head = MixturePolicyHead(4, low, high, num_components=2).double()
+    mix = head(torch.randn(5, 4, dtype=torch.float64))
+    plain = GaussianMixture(mix.weights, mix.means, mix.stds, low, high)
+    actions = torch.rand(5, 7, 2, dtype=torch.float64) * (high - low) + low
+    torch.testing.assert_close(mix.log_prob(actions), plain.log_prob(actions), rtol=1e-12, atol=1e-12)
+    grads = [torch.autograd.grad(m.log_prob(actions).sum(), head.out.weight, retain_graph=True)[0]
+             for m in (mix, plain)]
+    torch.testing.assert_close(grads[0], grads[1], rtol=1e-9, atol=1e-12)
 
 
 def test_initialisation_ranges():
