@@ -88,19 +88,17 @@ class MixturePolicyHead(nn.Module):
 
     def forward(self, features: torch.Tensor) -> GaussianMixture:
         raw_means, raw_log_stds, logits = self.heads(features)
-        shape = logits.shape[:-1] + (self.k, self.d)
-        log_stds = (raw_log_stds if self.std_scale == 1.0 else self.std_scale * raw_log_stds).view(shape)
+        log_stds = self.per_component(raw_log_stds if self.std_scale == 1.0 else self.std_scale * raw_log_stds)
         log_weights = torch.log_softmax(logits, dim=-1)
-        return GaussianMixture(log_weights.exp(), self.means(raw_means, shape), log_stds.exp(),
+        return GaussianMixture(log_weights.exp(), self.to_box(self.per_component(raw_means)), log_stds.exp(),
                                self.low, self.high, log_weights, log_stds)
 
     def greedy(self, features: torch.Tensor) -> torch.Tensor:
         """``forward(features).greedy()`` without what it does not need: the largest logit is the
         largest weight (softmax keeps their order), and only the chosen mean is scaled to the box."""
         raw_means, _, logits = self.heads(features)
-        raw_means = raw_means.view(logits.shape[:-1] + (self.k, self.d))
-        chosen = raw_means[torch.arange(logits.shape[0]), logits.argmax(dim=-1)]
-        return self.center + self.half_range * chosen
+        chosen = self.per_component(raw_means)[torch.arange(logits.shape[0]), logits.argmax(dim=-1)]
+        return self.to_box(chosen)
 
     # The layers are called through F.linear: nn.Module calls cost more than these small products.
     def heads(self, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -108,5 +106,10 @@ class MixturePolicyHead(nn.Module):
         h = F.relu(F.linear(features, self.fc.weight, self.fc.bias))
         return torch.tanh(F.linear(h, self.out.weight, self.out.bias)).split(self.split_sizes, dim=-1)
 
-    def means(self, raw: torch.Tensor, shape: tuple[int, ...]) -> torch.Tensor:
-        return self.center + self.half_range * raw.view(shape)
+    def per_component(self, raw: torch.Tensor) -> torch.Tensor:
+        """[.., K D] -> [.., K, D]."""
+        return raw.view(raw.shape[:-1] + (self.k, self.d))
+
+    def to_box(self, raw_means: torch.Tensor) -> torch.Tensor:
+        """tanh outputs in [-1, 1] to means in the action box."""
+        return self.center + self.half_range * raw_means

@@ -92,7 +92,7 @@ def _one_thread():
     return torch
 
 
-class MatmulFlops:
+class OperationCounter:
     """Counts the FLOPs of matrix products, forward and backward, and every tensor operation
     dispatched (views included), while active (a context)."""
 
@@ -174,7 +174,7 @@ def measure_aectl(agent: str, env: str, steps_scale: float, repeats: int, traini
             for batch in batches:
                 agent_obj.update(batch)
             blocks.append((time.perf_counter() - t0) / per_block)
-    with as_in_runs(), MatmulFlops() as counter:
+    with as_in_runs(), OperationCounter() as counter:
         agent_obj.update(buffer.sample(BATCH))
     environment.close()
     return {"steps": result.steps, "wall_s": wall, "run_steps_per_s": result.steps / wall,
@@ -226,7 +226,7 @@ def measure_peer(algorithm: str, steps: int, repeats: int, eval_every: int, eval
         for _ in range(UPDATES_PER_BLOCK):
             model.train(gradient_steps=1, batch_size=BATCH)
         blocks.append((time.perf_counter() - t0) / UPDATES_PER_BLOCK)
-    with MatmulFlops() as counter:
+    with OperationCounter() as counter:
         model.train(gradient_steps=1, batch_size=BATCH)
     return {"steps": steps, "wall_s": wall, "run_steps_per_s": steps / wall,
             "train_steps_per_s": steps / train_wall,
