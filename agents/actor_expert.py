@@ -10,7 +10,7 @@ state, keep the top ceil(rho N) by the Expert's value, and raise their log-likel
                 minimise (Q(s, a) - y)^2
                 (variant: a PICNN Expert, concave in a, its Wz clipped to >= 0 after each step)
         Actor:  a_1..a_N ~ pi(.|s);  I = top ceil(rho N) of Q(s, a_i)
-                maximise mean over I of log pi(a_i|s)
+                maximise mean over I of log pi(a_i|s)       (its gradient in closed form)
         soft-update Q_target
 """
 
@@ -29,7 +29,7 @@ from torch.nn import functional as F
 from agents.ascent import ascend_q
 from agents.base import Agent, obs_tensor
 from agents.mixture import GaussianMixture, MixturePolicyHead
-from agents.networks import LateFusionQ, StateLayer, adam, descend, soft_update
+from agents.networks import LateFusionQ, StateLayer, adam, descend, descend_from, soft_update
 from agents.params import AgentParams, param
 from agents.picnn_network import PICNNHead
 from agents.registry import register
@@ -184,10 +184,11 @@ class ActorExpert(Agent):
             # A shared first layer gives the Expert the features just computed for the Actor.
             expert_features = features.detach() if self.net.shared else self.net.expert_state(obs)
             elites = self.empirical_distribution(obs, samples, expert_features)
-        loss = -policy.log_prob(elites).mean()
+            # -mean log pi(elites) and its gradient with respect to the mixture, in closed form.
+            loss, outputs, gradients = policy.fit_gradients(elites)
         # Each loss reaches only its own optimiser's weights: the other branch's inputs are computed
         # without gradients.
-        descend(self.actor_optimizer, loss)
+        descend_from(self.actor_optimizer, outputs, gradients)
         return loss.item()
 
     def target_value(self, next_obs: torch.Tensor) -> torch.Tensor:

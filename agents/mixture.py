@@ -45,11 +45,45 @@ class GaussianMixture:
         """log pi(a | s) for actions [B, N, D] (N actions per state), returning [B, N]:
         logsumexp over k of log w_k - sum over d of (z_d^2 / 2 + log sigma_kd), minus D log sqrt(2 pi),
         with z = (a - mu_k) / sigma_k."""
+        _, per_component = self.per_component_log_probs(actions)
+        return torch.logsumexp(per_component, dim=-1) - actions.shape[-1] * LOG_SQRT_2PI
+
+    def per_component_log_probs(self, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """z = (a - mu_k) / sigma_k [B, N, K, D] and log w_k + log N(a; mu_k, sigma_k) + D log sqrt(2 pi)
+        [B, N, K], for actions [B, N, D]."""
         log_weights = torch.log(self.weights) if self.log_weights is None else self.log_weights
         z = (actions.unsqueeze(-2) - self.means.unsqueeze(-3)) / self.stds.unsqueeze(-3)   # [B, N, K, D]
         spread = torch.addcmul(self.log_std().unsqueeze(-3), z, z, value=0.5).sum(-1)      # [B, N, K]
-        per_component = log_weights.unsqueeze(-2) - spread
-        return torch.logsumexp(per_component, dim=-1) - actions.shape[-1] * LOG_SQRT_2PI
+        return z, log_weights.unsqueeze(-2) - spread
+
+    @torch.no_grad()
+    def fit_gradients(self, actions: torch.Tensor) -> tuple[torch.Tensor, list[torch.Tensor], list[torch.Tensor]]:
+        """The loss L = -mean log pi(a | s) over the B N actions [B, N, D] (fixed targets), the
+        tensors (means, log-stds, log-weights) and L's gradient with respect to each, in closed form:
+
+            dL/d mu_k        = -1/(B N) sum_i r_ik z_ik / sigma_k
+            dL/d log sigma_k = -1/(B N) sum_i r_ik (z_ik^2 - 1)
+            dL/d log w_k     = -1/(B N) sum_i r_ik
+
+        summed over the N actions a_i of each state, with z_ik = (a_i - mu_k) / sigma_k and r_ik the
+        responsibility of component k for a_i (the softmax over k of the per-component
+        log-likelihoods). Callers hand these to ``torch.autograd.backward``, which carries them back
+        through the network: about a dozen element-wise operations without a graph take the place
+        of the log-likelihood's graph, twice as many operations forward and backward, each costing
+        mostly its own overhead at these sizes. Needs the head's log-stds and log-weights, the
+        tensors the gradients are for.
+        """
+        if self.log_weights is None or self.log_stds is None:
+            raise ValueError("fit_gradients: the mixture needs its log-weights and log-stds")
+        z, per_component = self.per_component_log_probs(actions)
+        # dL/d(per-component log-likelihood) = -r / (B N)
+        d_per_component = torch.softmax(per_component, dim=-1).mul_(-1.0 / (actions.shape[0] * actions.shape[1]))
+        dz = d_per_component.unsqueeze(-1) * z                                     # [B, N, K, D]
+        d_log_weights = d_per_component.sum(1)                                     # [B, K]
+        d_means = dz.sum(1).div_(self.stds)                                        # [B, K, D]
+        d_log_stds = (dz * z).sum(1).sub_(d_log_weights.unsqueeze(-1))              # [B, K, D]
+        loss = actions.shape[-1] * LOG_SQRT_2PI - torch.logsumexp(per_component, dim=-1).mean()
+        return loss, [self.means, self.log_stds, self.log_weights], [d_means, d_log_stds, d_log_weights]
 
     def sample(self, n: int) -> torch.Tensor:
         """n actions per state, [B, n, D], clipped to the action box."""

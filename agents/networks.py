@@ -287,3 +287,13 @@ def descend(optimizer: torch.optim.Optimizer, loss: torch.Tensor, inputs=None) -
     optimizer.zero_grad(set_to_none=True)
     loss.backward(inputs=inputs)
     optimizer.step()
+
+
+def descend_from(optimizer: torch.optim.Optimizer, outputs: list[torch.Tensor],
+                 gradients: list[torch.Tensor]) -> None:
+    """One step of ``optimizer`` down a loss given by its gradients with respect to ``outputs`` of
+    the network (computed in closed form by the caller), which autograd carries back to the weights.
+    As in ``descend``, the outputs must reach no other optimiser's weights."""
+    optimizer.zero_grad(set_to_none=True)
+    torch.autograd.backward(outputs, gradients)
+    optimizer.step()

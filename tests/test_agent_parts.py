@@ -1,5 +1,6 @@
 """The shared parts of the agents and Actor-Expert's defining steps, checked on known inputs."""
 
+import copy
 import math
 
 import numpy as np
@@ -99,6 +100,50 @@ def test_mixture_log_prob_from_the_heads_logs_equals_the_plain_one():
     grads = [torch.autograd.grad(m.log_prob(actions).sum(), head.out.weight, retain_graph=True)[0]
              for m in (mix, plain)]
     torch.testing.assert_close(grads[0], grads[1], rtol=1e-9, atol=1e-12)
+
+
+@pytest.mark.parametrize("k, d, std_scale", [(1, 1, 1.0), (2, 2, 1.0), (3, 2, 2.0)])
+def test_mixture_fit_gradients_are_autograds_of_the_mean_log_likelihood(k, d, std_scale):
+    torch.manual_seed(4)
+    low, high = -torch.ones(d, dtype=torch.float64), 2 * torch.ones(d, dtype=torch.float64)
+    head = MixturePolicyHead(4, low, high, num_components=k, std_scale=std_scale).double()
+    for layer in (head.fc, head.out):  # weights well away from the initial near-zero outputs
+        torch.nn.init.normal_(layer.weight, std=0.5)
+    features = torch.randn(5, 4, dtype=torch.float64)
+    actions = torch.rand(5, 6, d, dtype=torch.float64) * (high - low) + low
+    params = list(head.parameters())
+    mix = head(features)
+    expected_loss = -mix.log_prob(actions).mean()
+    expected = torch.autograd.grad(expected_loss, params)
+    mix = head(features)
+    loss, outputs, gradients = mix.fit_gradients(actions)
+    assert not loss.requires_grad and not any(g.requires_grad for g in gradients)
+    torch.testing.assert_close(loss, expected_loss.detach(), rtol=1e-12, atol=1e-12)
+    for ours, theirs in zip(torch.autograd.grad(outputs, params, gradients), expected):
+        torch.testing.assert_close(ours, theirs, rtol=1e-9, atol=1e-12)
+
+
+def test_mixture_fit_gradients_need_the_heads_logs():
+    with pytest.raises(ValueError, match="log-weights and log-stds"):
+        random_mixture().fit_gradients(torch.zeros(5, 3, 2))
+
+
+def test_ccem_actor_update_descends_the_mean_log_likelihood_of_the_elites():
+    torch.manual_seed(0)
+    agent = make_agent(ActorExpert, actor_lr=1e-2)
+    reference = copy.deepcopy(agent)
+    obs = torch.randn(32, 1)
+    before = [p.clone() for p in agent.net.actor_parameters()]
+    state = torch.get_rng_state()
+    agent.update_actor(obs)
+    torch.set_rng_state(state)  # the same samples, so the same elites
+    policy = reference.net.policy(obs)
+    with torch.no_grad():
+        elites = reference.empirical_distribution(obs, policy.sample(30))
+    descend(reference.actor_optimizer, -policy.log_prob(elites).mean())
+    for ours, theirs in zip(agent.net.parameters(), reference.net.parameters()):
+        torch.testing.assert_close(ours, theirs, rtol=1e-5, atol=1e-6)
+    assert all(not torch.equal(p, b) for p, b in zip(agent.net.actor_parameters(), before))
 
 
 def test_initialisation_ranges():
