@@ -18,7 +18,6 @@ each run slower (how much depends on the machine), and runs that diverge end ear
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import os
 import platform
@@ -27,6 +26,7 @@ import time
 from pathlib import Path
 
 from aectl import __version__
+from aectl.build import code_fingerprint
 from aectl.config import RunConfig
 
 # Parameters that change values, never the amount of arithmetic of a step.
@@ -147,22 +147,6 @@ def machine_key() -> str:
 
 def host_key() -> str:
     return f"{platform.node()}|{platform.machine()}|{platform.processor()}|{os.cpu_count()}"
-
-
-def code_fingerprint() -> str:
-    """A hash of the source of everything a run executes (aectl, agents, envs)."""
-    import agents
-    import envs
-
-    import aectl
-
-    digest = hashlib.sha256()
-    for package in (aectl, agents, envs):
-        root = Path(package.__file__).parent
-        for path in sorted(root.rglob("*.py")):
-            digest.update(path.relative_to(root.parent).as_posix().encode())
-            digest.update(path.read_bytes())
-    return digest.hexdigest()[:12]
 
 
 class CostCache:

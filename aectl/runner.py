@@ -36,6 +36,7 @@ import numpy as np
 import torch
 from gymnasium.utils import seeding
 
+from aectl.build import build_key
 from aectl.checkpoint import CheckpointMismatch, env_state, generator_state, load_env_state
 from aectl.config import RunConfig
 from aectl.memory import keep_freed_memory
@@ -49,7 +50,7 @@ from envs.vector_pendulum import PENDULUM_ID, VectorPendulum
 
 # Independent random streams derived from one run seed.
 AGENT_STREAM, REPLAY_STREAM, EVAL_STREAM, EVAL_ACTION_STREAM = 1, 2, 3, 4
-CHECKPOINT_FORMAT = 2
+CHECKPOINT_FORMAT = 3
 
 log = logging.getLogger(__name__)
 
@@ -470,6 +471,9 @@ class Run:
         results = [{**dataclasses.asdict(member.result), "wall_time": wall_time} for member in self.members]
         return {
             "format": CHECKPOINT_FORMAT,
+            # Resumed by the same code and torch only: other code may draw other numbers from the
+            # same state, and the curve would be one that neither version gives alone.
+            "build": build_key(),
             "config_ids": [member.config.config_id for member in self.members],
             "seed": self.seed,
             "t": self.t,
@@ -482,7 +486,7 @@ class Run:
             "torch_rng": torch.get_rng_state(),
             "env": env_state(self.env),
             "evaluators": [member.evaluate.state_dict() for member in self.members],
-            # Not used to resume; a resumed run is bitwise the same only with the same build.
+            # Not used to resume.
             "provenance": {"host": platform.node(), "torch": torch.__version__, "numpy": np.__version__,
                            "saved_at": time.time()},
         }
@@ -491,6 +495,8 @@ class Run:
         """Continue from ``state``; raises CheckpointMismatch if it belongs to another run."""
         if state.get("format") != CHECKPOINT_FORMAT:
             raise CheckpointMismatch(f"checkpoint format {state.get('format')!r}, expected {CHECKPOINT_FORMAT}")
+        if state["build"] != build_key():
+            raise CheckpointMismatch(f"checkpoint made by another build ({state['build']}, this is {build_key()})")
         ids = [member.config.config_id for member in self.members]
         if (state["config_ids"], state["seed"]) != (ids, self.seed):
             raise CheckpointMismatch(f"checkpoint of config {', '.join(state['config_ids'])} seed "

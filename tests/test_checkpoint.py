@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 import torch
 
+import aectl.build
 from aectl.checkpoint import (CheckpointStore, JobCheckpoint, checkpoint_dir, env_state,
                               load_env_state)
 from aectl.config import RunConfig
@@ -199,6 +200,20 @@ def test_checkpoint_of_another_run_is_ignored(tmp_path, caplog):
     with caplog.at_level(logging.WARNING, logger="aectl.runner"):
         result = run(config, 0, checkpoint=store.job(9, every_s=None))
     assert "ignoring checkpoint" in caplog.text
+    assert result.eval_means == run(config, 0).eval_means
+
+
+def test_checkpoint_of_other_code_is_ignored(tmp_path, caplog, monkeypatch):
+    store = CheckpointStore(tmp_path)
+    config = RunConfig.build("ae", "Bimodal", protocol=BIMODAL)
+    with pytest.raises(RunInterrupted):
+        run(config, 0, should_stop=stop_at(40), checkpoint=store.job(9, every_s=None))
+    assert store.load(9)["build"] == aectl.build.build_key()
+    monkeypatch.setattr(aectl.build, "code_fingerprint", lambda: "edited-code")  # the source changed
+    with caplog.at_level(logging.WARNING, logger="aectl.runner"):
+        result = run(config, 0, checkpoint=store.job(9, every_s=None))
+    assert "another build" in caplog.text and "edited-code" in caplog.text
+    assert result.resumed_at == []
     assert result.eval_means == run(config, 0).eval_means
 
 
