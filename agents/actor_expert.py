@@ -10,7 +10,7 @@ state, keep the top ceil(rho N) by the Expert's value, and raise their log-likel
                 minimise (Q(s, a) - y)^2
                 (variant: a PICNN Expert, concave in a, its Wz clipped to >= 0 after each step)
         Actor:  a_1..a_N ~ pi(.|s);  I = top ceil(rho N) of Q(s, a_i)
-                maximise mean over I of log pi(a_i|s)       (its gradient in closed form)
+                maximise mean over I of log pi(a_i|s)   (gradient in closed form, backward by hand)
         soft-update Q_target
 """
 
@@ -29,7 +29,7 @@ from torch.nn import functional as F
 from agents.ascent import ascend_q
 from agents.base import Agent, obs_tensor
 from agents.mixture import GaussianMixture, MixturePolicyHead
-from agents.networks import LateFusionQ, StateLayer, adam, descend, descend_from, soft_update
+from agents.networks import LateFusionQ, StateLayer, adam, descend, soft_update, step_with
 from agents.params import AgentParams, param
 from agents.picnn_network import PICNNHead
 from agents.registry import register
@@ -177,18 +177,23 @@ class ActorExpert(Agent):
         return loss.item()
 
     def update_actor(self, obs: torch.Tensor) -> float:
-        features = self.net.actor_state(obs)
-        policy = self.net.actor(features)
+        """The Actor's CCEM step. The loss's gradient with respect to the mixture has a closed form,
+        so the step needs no autograd: the forward pass keeps its activations and the backward pass
+        is written out (autograd's operations, its numbers)."""
+        net = self.net
         with torch.no_grad():
-            samples = self.add_uniform_samples(policy.sample(self.params.num_samples))
+            features = net.actor_state(obs)
+            actor = net.actor.run(features)
+            samples = self.add_uniform_samples(actor.mixture.sample(self.params.num_samples))
             # A shared first layer gives the Expert the features just computed for the Actor.
-            expert_features = features.detach() if self.net.shared else self.net.expert_state(obs)
+            expert_features = features if net.shared else net.expert_state(obs)
             elites = self.empirical_distribution(obs, samples, expert_features)
-            # -mean log pi(elites) and its gradient with respect to the mixture, in closed form.
-            loss, outputs, gradients = policy.fit_gradients(elites)
-        # Each loss reaches only its own optimiser's weights: the other branch's inputs are computed
-        # without gradients.
-        descend_from(self.actor_optimizer, outputs, gradients)
+            loss, mixture_gradients = actor.mixture.fit_gradients(elites)   # of -mean log pi(elites)
+            gradients: dict = {}
+            d_features = net.actor.backward(actor, mixture_gradients, gradients)
+            net.actor_state.backward(obs, features, d_features, gradients)
+        # The Actor's weights only (a shared first layer with them): the Expert's are not touched.
+        step_with(self.actor_optimizer, gradients)
         return loss.item()
 
     def target_value(self, next_obs: torch.Tensor) -> torch.Tensor:

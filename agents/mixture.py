@@ -4,6 +4,11 @@ For each state the head outputs K components: mean = tanh(.) scaled to the actio
 std = exp(s * tanh(.)) (so std lies in [e^-s, e^s]) and weights = softmax(tanh(.)), all three
 read from one output layer. Sampling picks a component by weight, draws from it and clips to the
 box; the greedy action is the mean of the heaviest component.
+
+Fitting the mixture to fixed actions (CCEM's Actor step) needs no autograd: ``MixturePolicyHead.run``
+keeps the forward pass's activations, ``GaussianMixture.fit_gradients`` gives the loss's gradient
+with respect to the mixture in closed form, and ``MixturePolicyHead.backward`` carries it to the
+weights by hand.
 """
 
 from __future__ import annotations
@@ -15,7 +20,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from agents.networks import HIDDEN, hidden_layer, output_layer
+from agents.networks import HIDDEN, hidden_layer, linear_backward, output_layer, relu_backward
 
 LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
 
@@ -57,9 +62,9 @@ class GaussianMixture:
         return z, log_weights.unsqueeze(-2) - spread
 
     @torch.no_grad()
-    def fit_gradients(self, actions: torch.Tensor) -> tuple[torch.Tensor, list[torch.Tensor], list[torch.Tensor]]:
-        """The loss L = -mean log pi(a | s) over the B N actions [B, N, D] (fixed targets), the
-        tensors (means, log-stds, log-weights) and L's gradient with respect to each, in closed form:
+    def fit_gradients(self, actions: torch.Tensor) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
+        """The loss L = -mean log pi(a | s) over the B N actions [B, N, D] (fixed targets) and its
+        gradients with respect to the means, log-stds and log-weights, in closed form:
 
             dL/d mu_k        = -1/(B N) sum_i r_ik z_ik / sigma_k
             dL/d log sigma_k = -1/(B N) sum_i r_ik (z_ik^2 - 1)
@@ -67,14 +72,10 @@ class GaussianMixture:
 
         summed over the N actions a_i of each state, with z_ik = (a_i - mu_k) / sigma_k and r_ik the
         responsibility of component k for a_i (the softmax over k of the per-component
-        log-likelihoods). Callers hand these to ``torch.autograd.backward``, which carries them back
-        through the network: about a dozen element-wise operations without a graph take the place
-        of the log-likelihood's graph, twice as many operations forward and backward, each costing
-        mostly its own overhead at these sizes. Needs the head's log-stds and log-weights, the
-        tensors the gradients are for.
+        log-likelihoods). About a dozen element-wise operations without a graph, where the
+        log-likelihood's graph takes twice as many forward and backward, each costing mostly its
+        own overhead at these sizes.
         """
-        if self.log_weights is None or self.log_stds is None:
-            raise ValueError("fit_gradients: the mixture needs its log-weights and log-stds")
         z, per_component = self.per_component_log_probs(actions)
         # dL/d(per-component log-likelihood) = -r / (B N)
         d_per_component = torch.softmax(per_component, dim=-1).mul_(-1.0 / (actions.shape[0] * actions.shape[1]))
@@ -83,7 +84,7 @@ class GaussianMixture:
         d_means = dz.sum(1).div_(self.stds)                                        # [B, K, D]
         d_log_stds = (dz * z).sum(1).sub_(d_log_weights.unsqueeze(-1))              # [B, K, D]
         loss = actions.shape[-1] * LOG_SQRT_2PI - torch.logsumexp(per_component, dim=-1).mean()
-        return loss, [self.means, self.log_stds, self.log_weights], [d_means, d_log_stds, d_log_weights]
+        return loss, (d_means, d_log_stds, d_log_weights)
 
     def sample(self, n: int) -> torch.Tensor:
         """n actions per state, [B, n, D], clipped to the action box."""
@@ -98,6 +99,17 @@ class GaussianMixture:
         the same order, without ties that rounding the exponentials can make)."""
         heaviest = (self.weights if self.log_weights is None else self.log_weights).argmax(dim=-1)
         return self.means[torch.arange(self.means.shape[0]), heaviest]
+
+
+@dataclass
+class HeadPass:
+    """A forward pass of ``MixturePolicyHead`` without a graph: its input, hidden layer, tanh outputs
+    and the mixture they give."""
+
+    features: torch.Tensor
+    hidden: torch.Tensor
+    outputs: torch.Tensor
+    mixture: GaussianMixture
 
 
 class MixturePolicyHead(nn.Module):
@@ -121,24 +133,52 @@ class MixturePolicyHead(nn.Module):
         self.split_sizes = [self.k * self.d, self.k * self.d, self.k]
 
     def forward(self, features: torch.Tensor) -> GaussianMixture:
-        raw_means, raw_log_stds, logits = self.heads(features)
+        return self.mixture(self.layers(features)[1])
+
+    def greedy(self, features: torch.Tensor) -> torch.Tensor:
+        """``forward(features).greedy()`` without what it does not need: the largest logit is the
+        largest weight (softmax keeps their order), and only the chosen mean is scaled to the box."""
+        raw_means, _, logits = self.layers(features)[1].split(self.split_sizes, dim=-1)
+        chosen = self.per_component(raw_means)[torch.arange(logits.shape[0]), logits.argmax(dim=-1)]
+        return self.to_box(chosen)
+
+    # The layers are called through F.linear: nn.Module calls cost more than these small products.
+    def layers(self, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The hidden layer and the tanh of the output layer, [.., 200] and [.., 2KD + K]."""
+        hidden = F.relu(F.linear(features, self.fc.weight, self.fc.bias))
+        return hidden, torch.tanh(F.linear(hidden, self.out.weight, self.out.bias))
+
+    def mixture(self, outputs: torch.Tensor) -> GaussianMixture:
+        """The mixture read from the tanh outputs: raw means [.., KD], raw log-stds [.., KD], logits [.., K]."""
+        raw_means, raw_log_stds, logits = outputs.split(self.split_sizes, dim=-1)
         log_stds = self.per_component(raw_log_stds if self.std_scale == 1.0 else self.std_scale * raw_log_stds)
         log_weights = torch.log_softmax(logits, dim=-1)
         return GaussianMixture(log_weights.exp(), self.to_box(self.per_component(raw_means)), log_stds.exp(),
                                self.low, self.high, log_weights, log_stds)
 
-    def greedy(self, features: torch.Tensor) -> torch.Tensor:
-        """``forward(features).greedy()`` without what it does not need: the largest logit is the
-        largest weight (softmax keeps their order), and only the chosen mean is scaled to the box."""
-        raw_means, _, logits = self.heads(features)
-        chosen = self.per_component(raw_means)[torch.arange(logits.shape[0]), logits.argmax(dim=-1)]
-        return self.to_box(chosen)
+    @torch.no_grad()
+    def run(self, features: torch.Tensor) -> HeadPass:
+        """``forward(features)`` without a graph, keeping what ``backward`` needs."""
+        hidden, outputs = self.layers(features)
+        return HeadPass(features, hidden, outputs, self.mixture(outputs))
 
-    # The layers are called through F.linear: nn.Module calls cost more than these small products.
-    def heads(self, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """tanh of the output layer, split into raw means [.., KD], raw log-stds [.., KD], logits [.., K]."""
-        h = F.relu(F.linear(features, self.fc.weight, self.fc.bias))
-        return torch.tanh(F.linear(h, self.out.weight, self.out.bias)).split(self.split_sizes, dim=-1)
+    @torch.no_grad()
+    def backward(self, forward_pass: HeadPass, mixture_gradients: tuple[torch.Tensor, torch.Tensor, torch.Tensor],
+                 gradients: dict) -> torch.Tensor:
+        """Autograd's backward pass through the head, from a loss's gradients with respect to the
+        mixture's means, log-stds and log-weights (``GaussianMixture.fit_gradients``): the weights'
+        gradients go into ``gradients``, the features' is returned. The operations autograd runs, in
+        its order, so its numbers bit for bit (tests/test_agent_parts.py)."""
+        d_means, d_log_stds, d_log_weights = mixture_gradients
+        batch = forward_pass.outputs.shape[0]
+        d_raw_log_stds = d_log_stds if self.std_scale == 1.0 else d_log_stds * self.std_scale
+        d_logits = torch.ops.aten._log_softmax_backward_data(d_log_weights, forward_pass.mixture.log_weights, -1,
+                                                             forward_pass.outputs.dtype)
+        d_outputs = torch.cat([(d_means * self.half_range).view(batch, -1), d_raw_log_stds.view(batch, -1),
+                               d_logits], dim=-1)
+        d_hidden = linear_backward(self.out, forward_pass.hidden, torch.ops.aten.tanh_backward(d_outputs, forward_pass.outputs),
+                                   gradients)
+        return linear_backward(self.fc, forward_pass.features, relu_backward(d_hidden, forward_pass.hidden), gradients)
 
     def per_component(self, raw: torch.Tensor) -> torch.Tensor:
         """[.., K D] -> [.., K, D]."""

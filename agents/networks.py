@@ -60,6 +60,12 @@ class StateLayer(nn.Module):
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         return F.relu(F.linear(obs, self.fc.weight, self.fc.bias))
 
+    @torch.no_grad()
+    def backward(self, obs: torch.Tensor, features: torch.Tensor, d_features: torch.Tensor,
+                 gradients: dict) -> None:
+        """The weights' gradients from the features' (see ``linear_backward``); none for the states."""
+        linear_backward(self.fc, obs, relu_backward(d_features, features), gradients, input_gradient=False)
+
 
 class LateFusionQ(nn.Module):
     """Q(s, a) with the action joining late: concat(features(s), a) -> FC 200 -> ReLU -> 1.
@@ -131,7 +137,7 @@ class ActionValues:
         pre_activation = self.head.pre_activation(self.state_part, self.w_action, actions)
         # ReLU's backward, autograd's own kernel: the output row where the input is > 0, else 0.
         out_row = self.head.out.weight[0].expand_as(pre_activation)
-        passed = torch.ops.aten.threshold_backward(out_row, pre_activation, 0)
+        passed = relu_backward(out_row, pre_activation)
         return passed.view(-1, passed.shape[-1]).mm(self.w_action).view(actions.shape)
 
 
@@ -175,7 +181,7 @@ def input_gradient(net: MLP, inputs: torch.Tensor) -> torch.Tensor:
         activations.append(x)
     grad = output.weight[0].expand_as(x)
     for layer, activation in zip(reversed(hidden), reversed(activations)):
-        grad = torch.ops.aten.threshold_backward(grad, activation, 0)
+        grad = relu_backward(grad, activation)
         grad = grad.reshape(-1, grad.shape[-1]).mm(layer.weight).view(*activation.shape[:-1], layer.in_features)
     return grad
 
@@ -289,11 +295,27 @@ def descend(optimizer: torch.optim.Optimizer, loss: torch.Tensor, inputs=None) -
     optimizer.step()
 
 
-def descend_from(optimizer: torch.optim.Optimizer, outputs: list[torch.Tensor],
-                 gradients: list[torch.Tensor]) -> None:
-    """One step of ``optimizer`` down a loss given by its gradients with respect to ``outputs`` of
-    the network (computed in closed form by the caller), which autograd carries back to the weights.
-    As in ``descend``, the outputs must reach no other optimiser's weights."""
-    optimizer.zero_grad(set_to_none=True)
-    torch.autograd.backward(outputs, gradients)
+
+# Backward passes by hand, for updates whose loss gradient is known in closed form: autograd's own
+# kernels in its order (so its numbers), without recording a graph in the forward pass or running
+# the engine in the backward pass, which at these sizes cost more than the arithmetic.
+def linear_backward(layer: nn.Linear, inputs: torch.Tensor, grad: torch.Tensor, gradients: dict,
+                    input_gradient: bool = True) -> torch.Tensor | None:
+    """Through ``F.linear(inputs, layer.weight, layer.bias)`` for inputs [B, in]: the weight's and
+    bias's gradients go into ``gradients``; returns the inputs' (None without ``input_gradient``)."""
+    gradients[layer.weight] = grad.t().mm(inputs)
+    gradients[layer.bias] = grad.sum(0)
+    return grad.mm(layer.weight) if input_gradient else None
+
+
+def relu_backward(grad: torch.Tensor, output: torch.Tensor) -> torch.Tensor:
+    """Through a ReLU, from its output: autograd's kernel."""
+    return torch.ops.aten.threshold_backward(grad, output, 0)
+
+
+def step_with(optimizer: torch.optim.Optimizer, gradients: dict) -> None:
+    """One step of ``optimizer`` with gradients computed by hand, one for each of its parameters."""
+    for group in optimizer.param_groups:
+        for parameter in group["params"]:
+            parameter.grad = gradients[parameter]
     optimizer.step()

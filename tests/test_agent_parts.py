@@ -12,7 +12,7 @@ from agents.actor_expert import ActorExpert, top_by_value
 from agents.actor_expert_plus import ActorExpertPlus
 from agents.ascent import ascend_q
 from agents.mixture import GaussianMixture, MixturePolicyHead
-from agents.networks import StateActionQ, descend, hidden_layer, output_layer, soft_update
+from agents.networks import StateActionQ, StateLayer, descend, hidden_layer, output_layer, soft_update
 from agents.noise import OUNoise
 from agents.params import ParamError, parse_params
 from agents.registry import UnknownAgent, get_agent
@@ -116,16 +116,33 @@ def test_mixture_fit_gradients_are_autograds_of_the_mean_log_likelihood(k, d, st
     expected_loss = -mix.log_prob(actions).mean()
     expected = torch.autograd.grad(expected_loss, params)
     mix = head(features)
-    loss, outputs, gradients = mix.fit_gradients(actions)
+    loss, gradients = mix.fit_gradients(actions)
     assert not loss.requires_grad and not any(g.requires_grad for g in gradients)
     torch.testing.assert_close(loss, expected_loss.detach(), rtol=1e-12, atol=1e-12)
-    for ours, theirs in zip(torch.autograd.grad(outputs, params, gradients), expected):
-        torch.testing.assert_close(ours, theirs, rtol=1e-9, atol=1e-12)
+    ours = torch.autograd.grad([mix.means, mix.log_stds, mix.log_weights], params, gradients)
+    for mine, theirs in zip(ours, expected):
+        torch.testing.assert_close(mine, theirs, rtol=1e-9, atol=1e-12)
 
 
-def test_mixture_fit_gradients_need_the_heads_logs():
-    with pytest.raises(ValueError, match="log-weights and log-stds"):
-        random_mixture().fit_gradients(torch.zeros(5, 3, 2))
+@pytest.mark.parametrize("std_scale", [1.0, 2.0])
+def test_policy_head_backward_by_hand_is_autograds_bit_for_bit(std_scale):
+    torch.manual_seed(5)
+    k, d = 2, 3
+    low, high = -torch.ones(d), 2 * torch.ones(d)
+    state = StateLayer(4)
+    head = MixturePolicyHead(state.out_dim, low, high, num_components=k, std_scale=std_scale)
+    obs = torch.randn(32, 4)
+    mixture_gradients = (torch.randn(32, k, d), torch.randn(32, k, d), torch.randn(32, k))
+    mix = head(state(obs))
+    expected = torch.autograd.grad([mix.means, mix.log_stds, mix.log_weights],
+                                   [*head.parameters(), *state.parameters()], mixture_gradients)
+    gradients = {}
+    features = state(obs).detach()
+    forward = head.run(features)
+    assert torch.equal(forward.mixture.means, mix.means) and torch.equal(forward.mixture.stds, mix.stds)
+    state.backward(obs, features, head.backward(forward, mixture_gradients, gradients), gradients)
+    ours = [gradients[p] for p in [*head.parameters(), *state.parameters()]]
+    assert all(torch.equal(mine, theirs) for mine, theirs in zip(ours, expected))
 
 
 def test_ccem_actor_update_descends_the_mean_log_likelihood_of_the_elites():
