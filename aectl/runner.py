@@ -495,8 +495,9 @@ class Run:
         """Continue from ``state``; raises CheckpointMismatch if it belongs to another run."""
         if state.get("format") != CHECKPOINT_FORMAT:
             raise CheckpointMismatch(f"checkpoint format {state.get('format')!r}, expected {CHECKPOINT_FORMAT}")
-        if state["build"] != build_key():
-            raise CheckpointMismatch(f"checkpoint made by another build ({state['build']}, this is {build_key()})")
+        build = build_key()  # hashes the source: once
+        if state["build"] != build:
+            raise CheckpointMismatch(f"checkpoint made by another build ({state['build']}, this is {build})")
         ids = [member.config.config_id for member in self.members]
         if (state["config_ids"], state["seed"]) != (ids, self.seed):
             raise CheckpointMismatch(f"checkpoint of config {', '.join(state['config_ids'])} seed "

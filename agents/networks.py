@@ -295,7 +295,6 @@ def descend(optimizer: torch.optim.Optimizer, loss: torch.Tensor, inputs=None) -
     optimizer.step()
 
 
-
 # Backward passes by hand, for updates whose loss gradient is known in closed form: autograd's own
 # kernels in its order (so its numbers), without recording a graph in the forward pass or running
 # the engine in the backward pass, which at these sizes cost more than the arithmetic.
