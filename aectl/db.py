@@ -17,12 +17,13 @@ Tables:
 from __future__ import annotations
 
 import os
-from typing import Any
+from contextlib import contextmanager
+from typing import Any, Iterator
 
 import numpy as np
 from sqlalchemy import (Boolean, Float, ForeignKey, Index, Integer, LargeBinary, String, Text,
                         UniqueConstraint, create_engine, event, inspect, select)
-from sqlalchemy.engine import Engine
+from sqlalchemy.engine import Connection, Engine
 from sqlalchemy.ext.compiler import compiles
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
 from sqlalchemy.sql.expression import FunctionElement
@@ -31,6 +32,8 @@ from sqlalchemy.types import Float as FloatType
 SCHEMA_VERSION = 1
 DEFAULT_URL = "sqlite:///aectl.db"
 JOB_STATES = ("pending", "running", "done", "failed")
+# How long a SQLite connection waits for another process's write lock before "database is locked".
+SQLITE_BUSY_TIMEOUT_S = 60.0
 
 
 class Base(DeclarativeBase):
@@ -157,7 +160,11 @@ def make_engine(url: str | None = None, *, read_only: bool = False) -> Engine:
         path = url.split(":///", 1)[-1]
         if read_only and path and path != ":memory:":
             url = f"sqlite:///file:{os.path.abspath(path)}?mode=ro&uri=true"
-        kwargs["connect_args"] = {"timeout": 60}
+        kwargs["connect_args"] = {"timeout": SQLITE_BUSY_TIMEOUT_S}
+    else:
+        # A pooled connection to a server that was restarted is dead: test it before each use and
+        # reconnect, instead of failing the first statement that meets it.
+        kwargs["pool_pre_ping"] = True
     try:
         engine = create_engine(url, **kwargs)
     except Exception as error:  # a malformed URL or a missing driver
@@ -177,7 +184,7 @@ def _configure_sqlite(engine: Engine, read_only: bool) -> None:
         if not read_only:
             cursor.execute("PRAGMA journal_mode=WAL")
             cursor.execute("PRAGMA synchronous=NORMAL")
-        cursor.execute("PRAGMA busy_timeout=60000")
+        cursor.execute(f"PRAGMA busy_timeout={int(SQLITE_BUSY_TIMEOUT_S * 1000)}")
         cursor.execute("PRAGMA foreign_keys=ON")
         cursor.close()
 
@@ -198,19 +205,42 @@ def init_schema(engine: Engine) -> None:
     """Create the tables if missing and record the schema version; refuse a newer database.
 
     Only ``aectl db init`` and ``aectl sweep create`` call this: workers only check the version, so
-    many workers starting at once never race to create tables.
+    many workers starting at once never race to create tables. Creators that start at once take
+    turns under ``schema_lock``; whoever comes second finds the tables and only checks them.
     """
     try:
-        if inspect(engine).has_table(SchemaInfo.__tablename__):
-            check_schema(engine)
-            return
-        Base.metadata.create_all(engine)
-        with engine.begin() as conn:
-            conn.execute(SchemaInfo.__table__.insert().values(key="schema_version", value=str(SCHEMA_VERSION)))
+        if not inspect(engine).has_table(SchemaInfo.__tablename__):
+            with schema_lock(engine) as conn:
+                if not inspect(conn).has_table(SchemaInfo.__tablename__):
+                    Base.metadata.create_all(conn)
+                    conn.execute(SchemaInfo.__table__.insert().values(key="schema_version",
+                                                                      value=str(SCHEMA_VERSION)))
+        check_schema(engine)
     except DatabaseError:
         raise
     except Exception as error:
         raise DatabaseError(f"cannot initialise the database: {_first_line(error)}") from None
+
+
+# Any fixed number: the advisory lock's first key says "aectl's schema", the second which schema.
+_SCHEMA_LOCK_KEY = 0x61656374
+
+
+@contextmanager
+def schema_lock(engine: Engine) -> Iterator[Connection]:
+    """A transaction that only one process at a time holds, for creating or changing the schema.
+
+    PostgreSQL: a transaction-level advisory lock keyed by the current schema (tables and types
+    created concurrently otherwise collide in its catalogue); SQLite: the write lock, taken at BEGIN.
+    The tables made inside commit together with the lock's release.
+    """
+    with engine.connect() as conn:
+        begin_immediate(conn)
+        with conn.begin():
+            if conn.dialect.name == "postgresql":
+                conn.exec_driver_sql(f"SELECT pg_advisory_xact_lock({_SCHEMA_LOCK_KEY}, "
+                                     "hashtext(coalesce(current_schema(), '')))")
+            yield conn
 
 
 def check_schema(engine: Engine) -> None:

@@ -220,11 +220,20 @@ def finish(engine: Engine, job: ClaimedJob, result: Any, provenance: dict | None
                               .values(state="done", finished_at=db_now(), lease_expires=None,
                                       error=None)).rowcount
         if marked != 1:
-            return False  # leaving the block commits nothing: no row was changed
+            # Leaving the block commits nothing: no row was changed. A call retried after the
+            # database went away during its COMMIT finds its own result already recorded.
+            return _done_by(conn, job)
         conn.execute(insert(Result.__table__), [summary])
         if curve:
             conn.execute(insert(Evaluation.__table__), curve)
     return True
+
+
+def _done_by(conn: Connection, job: ClaimedJob) -> bool:
+    """The job is done, and by this claim: only its own finish can have made it so (the fence)."""
+    return conn.execute(select(jobs.c.id).where(jobs.c.id == job.id, jobs.c.state == "done",
+                                                jobs.c.worker == job.worker,
+                                                jobs.c.attempts == job.attempts)).first() is not None
 
 
 def fail_job(engine: Engine, job: ClaimedJob, error: str, traceback: str | None = None) -> bool:

@@ -13,6 +13,11 @@
                                         queue.release (the file stays for whoever claims it next)
         the lease was lost           -> drop the run (someone else owns the job and its checkpoint)
 
+Every database call above goes through one ``Outages`` per process (aectl.outages): while the
+database is unreachable or locked the call is retried with growing pauses, for up to
+--db-outage-limit seconds (default 600), and training goes on meanwhile; a claim that lapsed in the
+outage is fenced as any other (finish and heartbeat find the job is no longer theirs).
+
 Signals: the first SIGTERM or SIGINT asks every process to stop at its next step and release its job,
 then exit 0; a second one exits at once (the job's lease then expires and another worker reclaims it).
 With ``procs > 1`` the parent spawns the processes, shows progress read from the database, and
@@ -41,6 +46,7 @@ from sqlalchemy.exc import SQLAlchemyError
 from aectl import queue
 from aectl.checkpoint import DEFAULT_INTERVAL_S, CheckpointStore
 from aectl.db import DatabaseError
+from aectl.outages import DEFAULT_LIMIT_S, GaveUp, Outages
 
 SLURM_VARIABLES = ("SLURM_JOB_ID", "SLURM_ARRAY_JOB_ID", "SLURM_ARRAY_TASK_ID")
 
@@ -57,6 +63,7 @@ class WorkerOptions:
     poll_s: float = 5.0                # how often --wait looks for new work
     checkpoint_every_s: float | None = DEFAULT_INTERVAL_S  # 0 or None: no checkpoints at all
     share_training: bool = True        # claim a job's evaluation variants with it and train once
+    outage_limit_s: float = DEFAULT_LIMIT_S  # how long to retry an unreachable or locked database
 
 
 OUTCOMES = ("done", "failed", "released", "lost")
@@ -178,20 +185,28 @@ class Heartbeat(threading.Thread):
     """Renews the leases of the jobs one run serves every third of their length; sets ``lost``
     when the first of them (the one the run trains as) is no longer ours."""
 
-    def __init__(self, engine, jobs: list[queue.ClaimedJob], lease_s: float):
+    def __init__(self, engine, jobs: list[queue.ClaimedJob], lease_s: float, db: Outages):
         super().__init__(daemon=True, name=f"heartbeat-{jobs[0].id}")
-        self.engine, self.jobs, self.lease_s = engine, jobs, lease_s
+        self.engine, self.jobs, self.lease_s, self.db = engine, jobs, lease_s, db
         self.lost = threading.Event()
         self.done = threading.Event()
+        self.gave_up: DatabaseError | None = None  # the outage outlasted --db-outage-limit
 
     def run(self) -> None:
         while not self.done.wait(max(self.lease_s / 3.0, 0.05)):
             for job in self.jobs:
                 try:
                     # A variant that is no longer ours is fenced out when its result is written.
-                    if not queue.heartbeat(self.engine, job, self.lease_s) and job is self.jobs[0]:
+                    if (not self.db.call("heartbeat", queue.heartbeat, self.engine, job, self.lease_s,
+                                         unless=self.done.is_set) and job is self.jobs[0]):
                         self.lost.set()
                         return
+                except GaveUp:  # the run ended while the database was away
+                    return
+                except DatabaseError as error:  # stop the run; the worker exits with this error
+                    self.gave_up = error
+                    self.lost.set()
+                    return
                 except Exception as error:  # a database hiccup: try again at the next beat
                     print(f"aectl worker: heartbeat for job {job.id} failed: {error}", file=sys.stderr)
 
@@ -245,19 +260,21 @@ def describe(job: queue.ClaimedJob) -> str:
 
 def run_job(engine, jobs: list[queue.ClaimedJob], worker_id: str, options: WorkerOptions,
             should_stop: Callable[[], bool], log: Callable[[str], None],
-            store: CheckpointStore | None = None) -> list[str]:
+            store: CheckpointStore | None = None, db: Outages | None = None) -> list[str]:
     """Run claimed jobs to their outcomes: 'done', 'failed', 'released' or 'lost', one per job.
 
     ``jobs`` is one job, or one job and its evaluation variants (``claim_variants``): one training
     serves them all (aectl.runner.run_together), and each gets its own result. With a ``store``
     (and --checkpoint-every not 0) the run resumes from the first job's checkpoint and saves one
     periodically and when stopped. The file is removed once the jobs are done or failed under this
-    claim; released jobs keep it; a lost job's file belongs to the new owner.
+    claim; released jobs keep it; a lost job's file belongs to the new owner. Database calls go
+    through ``db`` (retried through an outage).
     """
     from aectl.runner import RunInterrupted, run_together
 
+    db = db or Outages(options.outage_limit_s, _outage_line)
     first = jobs[0]
-    heartbeat = Heartbeat(engine, jobs, options.lease_s)
+    heartbeat = Heartbeat(engine, jobs, options.lease_s, db)
     heartbeat.start()
     where = describe(first)
     if len(jobs) > 1:
@@ -273,13 +290,15 @@ def run_job(engine, jobs: list[queue.ClaimedJob], worker_id: str, options: Worke
                                should_stop=lambda: should_stop() or heartbeat.lost.is_set())
     except RunInterrupted as stopped:
         heartbeat.stop()
+        if heartbeat.gave_up is not None:
+            raise heartbeat.gave_up
         if heartbeat.lost.is_set():
             for job in jobs[1:]:
-                queue.release(engine, job)
+                db.call("release", queue.release, engine, job)
             log(f"{where}: lease lost, run dropped")
             return ["lost"] + ["released"] * (len(jobs) - 1)
         for job in jobs:
-            queue.release(engine, job)
+            db.call("release", queue.release, engine, job)
         saved = checkpoint is not None and not checkpoint.last_save_failed
         log(f"{where}: released ({stopped}{'; checkpoint saved' if saved else ''})")
         return ["released"] * len(jobs)
@@ -288,7 +307,7 @@ def run_job(engine, jobs: list[queue.ClaimedJob], worker_id: str, options: Worke
         message = f"{type(error).__name__}: {error}"
         outcomes = []
         for job in jobs:
-            failed = queue.fail_job(engine, job, message, traceback.format_exc())
+            failed = db.call("fail", queue.fail_job, engine, job, message, traceback.format_exc())
             if failed and store is not None:
                 store.remove(job.id)
             outcomes.append("failed")
@@ -298,16 +317,17 @@ def run_job(engine, jobs: list[queue.ClaimedJob], worker_id: str, options: Worke
     outcomes = []
     for job, config, result in zip(jobs, configs, results):
         outcomes.append(record(engine, job, config, result, worker_id, log, store,
-                               trained_with=[other.id for other in jobs if other is not job]))
+                               trained_with=[other.id for other in jobs if other is not job], db=db))
     return outcomes
 
 
 def record(engine, job: queue.ClaimedJob, config, result, worker_id: str, log: Callable[[str], None],
-           store: CheckpointStore | None, trained_with: list[int]) -> str:
+           store: CheckpointStore | None, trained_with: list[int], db: Outages) -> str:
     """Write one finished job's result ('done'), or report that its claim was lost ('lost')."""
     where = describe(job)
     resumed_at = getattr(result, "resumed_at", [])
-    if not queue.finish(engine, job, result, provenance(worker_id, job, resumed_at, trained_with)):
+    if not db.call("finish", queue.finish, engine, job, result,
+                   provenance(worker_id, job, resumed_at, trained_with)):
         log(f"{where}: finished but its lease was lost; result discarded")
         return "lost"
     if store is not None:
@@ -321,7 +341,7 @@ def record(engine, job: queue.ClaimedJob, config, result, worker_id: str, log: C
 
 
 def claim_with_variants(engine, job: queue.ClaimedJob, options: WorkerOptions,
-                        slots: "JobSlots") -> list[queue.ClaimedJob]:
+                        slots: "JobSlots", db: Outages) -> list[queue.ClaimedJob]:
     """``job`` and the pending jobs that differ from it only in how they evaluate, which one
     training serves (none with --no-shared-training, or beyond --max-jobs)."""
     if not options.share_training:
@@ -330,14 +350,14 @@ def claim_with_variants(engine, job: queue.ClaimedJob, options: WorkerOptions,
         variants = config_of(job).evaluation_variants()
     except Exception:  # a config this code cannot read: run_job records the failure
         return [job]
-    claimed = queue.claim_variants(engine, job, [variant.config_id for variant in variants],
-                                   options.lease_s, options.sweep)
+    claimed = db.call("claim", queue.claim_variants, engine, job,
+                      [variant.config_id for variant in variants], options.lease_s, options.sweep)
     jobs = [job]
     for variant in claimed:
         if slots.take():
             jobs.append(variant)
         else:
-            queue.release(engine, variant)
+            db.call("release", queue.release, engine, variant)
     return jobs
 
 
@@ -350,20 +370,26 @@ def work_loop(options: WorkerOptions, stop: StopRequest, slots: JobSlots, tally:
     deadline = time.monotonic() + options.max_time if options.max_time else None
     past_deadline = (lambda: time.monotonic() >= deadline) if deadline else (lambda: False)
     should_stop = lambda: stop() or past_deadline()
+    db = Outages(options.outage_limit_s, _outage_line)
     try:
         while not should_stop():
             if not slots.take():
                 break
-            queue.reclaim_expired(engine, options.max_attempts)
-            job = queue.claim(engine, worker_id, options.lease_s, options.sweep)
+            try:  # nothing is held yet: a stop during an outage need not wait for the database
+                db.call("reclaim", queue.reclaim_expired, engine, options.max_attempts, unless=should_stop)
+                job = db.call("claim", queue.claim, engine, worker_id, options.lease_s, options.sweep,
+                              unless=should_stop)
+            except GaveUp:
+                slots.give_back()
+                break
             if job is None:
                 slots.give_back()
                 if not options.wait:
                     break
                 _sleep_unless(should_stop, options.poll_s)
                 continue
-            jobs = claim_with_variants(engine, job, options, slots)
-            for outcome in run_job(engine, jobs, worker_id, options, should_stop, log, store):
+            jobs = claim_with_variants(engine, job, options, slots, db)
+            for outcome in run_job(engine, jobs, worker_id, options, should_stop, log, store, db):
                 tally.add(outcome)
     except SQLAlchemyError as error:  # the server went away, or a lock wait ran out
         raise DatabaseError(f"worker lost the database: {str(error).splitlines()[0]}") from None
@@ -384,6 +410,11 @@ def _quiet(_line: str) -> None:
 
 def _print_line(line: str) -> None:
     print(f"[{os.getpid()}] {line}", flush=True)
+
+
+def _outage_line(line: str) -> None:
+    """Outages are reported even under a progress bar: a worker waiting on the database looks stuck."""
+    print(f"aectl worker: [{os.getpid()}] {line}", file=sys.stderr, flush=True)
 
 
 def _child_main(options: WorkerOptions, shared_stop, counter, shared_tally, verbose: bool) -> None:
@@ -437,7 +468,9 @@ def run_workers(options: WorkerOptions, procs: int = 1, *, progress: bool | None
             restore_signals()
     else:
         exit_code = _run_processes(options, procs, monitor, tally, verbose=not progress)
-    after = queue.state_counts(engine, options.sweep)
+    # The workers may have ended in an outage that is not over yet.
+    after = Outages(options.outage_limit_s, _outage_line).call("status", queue.state_counts, engine,
+                                                               options.sweep)
     engine.dispose()
     return WorkSummary(tally.as_dict(), after, time.monotonic() - started, exit_code)
 
@@ -494,6 +527,15 @@ class Monitor(threading.Thread):
         self.rich, self.every, self.plain_every = rich, every, plain_every
         self.finished = threading.Event()
         self.started_at = time.monotonic()
+        self.last = before
+
+    def counts(self) -> dict:
+        """The queue's counts now, or the last ones read while the database is unreachable."""
+        try:
+            self.last = queue.state_counts(self.engine, self.sweep)
+        except SQLAlchemyError:  # the workers report the outage; the display waits it out
+            pass
+        return self.last
 
     def line(self, counts: dict) -> str:
         total = sum(counts.values())
@@ -516,7 +558,7 @@ class Monitor(threading.Thread):
                 self._run_rich()
             else:
                 while not self.finished.wait(self.plain_every):
-                    print(self.line(queue.state_counts(self.engine, self.sweep)), file=self.out, flush=True)
+                    print(self.line(self.counts()), file=self.out, flush=True)
         except Exception as error:  # progress must never take a worker down
             print(f"aectl worker: progress display stopped: {error}", file=sys.stderr)
 
@@ -530,11 +572,11 @@ class Monitor(threading.Thread):
         with Progress(*columns, console=Console(file=self.out), transient=False) as bar:
             task = bar.add_task("jobs", total=None, running=0, failed=0, eta="unknown")
             while True:
-                counts = queue.state_counts(self.engine, self.sweep)
+                counts = self.counts()
                 bar.update(task, total=sum(counts.values()), completed=counts["done"] + counts["failed"],
                            running=counts["running"], failed=counts["failed"], eta=self.eta(counts))
                 if self.finished.wait(self.every):
-                    counts = queue.state_counts(self.engine, self.sweep)
+                    counts = self.counts()
                     bar.update(task, total=sum(counts.values()), completed=counts["done"] + counts["failed"],
                                running=counts["running"], failed=counts["failed"], eta=self.eta(counts))
                     return

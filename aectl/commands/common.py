@@ -34,6 +34,10 @@ def user_errors():
     except Exception as error:
         if isinstance(error, (typer.Exit, typer.Abort)):
             raise
+        from aectl.outages import explain, is_transient
+
+        if is_transient(error):  # a lock held past the busy timeout, a server that is down
+            fail(explain(error))
         # Imported here, not at the top: aectl.config pulls in the agents and torch (about a second),
         # which commands that only read the database never need.
         from aectl.config import USER_ERRORS

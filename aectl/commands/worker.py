@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from typing import Annotated, Optional
 
 import typer
@@ -19,6 +20,7 @@ def worker(
     max_attempts: Annotated[int, typer.Option("--max-attempts", help="a job whose lease expired this many times is failed")] = 3,
     checkpoint_every: Annotated[float, typer.Option("--checkpoint-every", metavar="SECONDS", help="save a running job's state this often (and when stopped), so it resumes instead of starting over; 0: no checkpoints")] = 600.0,
     shared_training: Annotated[bool, typer.Option("--shared-training/--no-shared-training", help="train once for jobs that differ only in how they evaluate (sample vs mean action), each getting its own result")] = True,
+    db_outage_limit: Annotated[float, typer.Option("--db-outage-limit", metavar="SECONDS", help="while the database is unreachable or locked, retry for up to this long (training goes on meanwhile), then exit 2; 0: exit at the first failure")] = 600.0,
     db: DbOption = None,
 ) -> None:
     """Claim jobs from the queue, run them, and record their results.
@@ -27,7 +29,8 @@ def worker(
 
     A second signal exits at once. Whoever claims the job next resumes it from its checkpoint.
 
-    Many workers on many machines can share one PostgreSQL database.
+    Many workers on many machines can share one PostgreSQL database. A database restart is waited
+    out (--db-outage-limit): the worker logs when the outage starts and ends, and goes on.
 
     Example: aectl worker --procs 4 --sweep bimodal-ae --max-time 3500
     """
@@ -42,10 +45,13 @@ def worker(
                 raise UserError(f"{option} must be positive, got {value}")
         if checkpoint_every < 0:
             raise UserError(f"--checkpoint-every must be 0 (no checkpoints) or positive, got {checkpoint_every}")
+        if not 0 <= db_outage_limit < math.inf:  # also refuses nan
+            raise UserError(f"--db-outage-limit must be 0 (no retries) or a positive number of seconds, "
+                            f"got {db_outage_limit}")
         options = WorkerOptions(url=db, sweep=sweep, max_jobs=max_jobs, max_time=max_time, wait=wait,
                                 lease_s=lease, max_attempts=max_attempts,
                                 checkpoint_every_s=checkpoint_every or None,
-                                share_training=shared_training)
+                                share_training=shared_training, outage_limit_s=db_outage_limit)
         summary = run_workers(options, procs or default_procs())
     outcome = summary.outcomes
     counts = summary.counts
