@@ -90,7 +90,7 @@ class Outages:
                     raise
                 lasted = self._failed(what, error)
                 if lasted >= self.limit_s:
-                    raise DatabaseError(f"the database has been unreachable for {lasted:.0f} s "
+                    raise DatabaseError(f"the database has been unreachable or locked for {lasted:.0f} s "
                                         f"(the limit is {self.limit_s:g} s): {first_line(error)}") from None
                 self._wait(min(pause * self._jitter.uniform(0.75, 1.25), self.limit_s - lasted), unless)
                 pause = min(pause * 2, LONGEST_PAUSE_S)
@@ -104,8 +104,9 @@ class Outages:
             now = self.clock()
             if self._since is None:
                 self._since = now
-                self.log(f"database unreachable ({what}: {first_line(error)}); retrying for up to "
-                         f"{self.limit_s:g} s")
+                if self.limit_s > 0:  # with no retries, the error itself is the one line
+                        self.log(f"database unreachable ({what}: {first_line(error)}); retrying for up to "
+                             f"{self.limit_s:g} s")
             return now - self._since
 
     def _recovered(self) -> None:
