@@ -171,7 +171,22 @@ def make_engine(url: str | None = None, *, read_only: bool = False) -> Engine:
         raise DatabaseError(f"cannot use database URL {url!r}: {error}") from None
     if engine.dialect.name == "sqlite":
         _configure_sqlite(engine, read_only)
+    elif engine.dialect.name == "postgresql":
+        _bound_waits(engine)
     return engine
+
+
+# libpq's waits for a server that says nothing (a dead network, not a refused connection), which
+# are unbounded by default: connecting gives up after 10 s, and TCP keepalives find a silent peer
+# in about a minute, so a worker's call fails and is retried instead of hanging.
+_PG_WAITS = {"connect_timeout": 10, "keepalives_idle": 30, "keepalives_interval": 10, "keepalives_count": 3}
+
+
+def _bound_waits(engine: Engine) -> None:
+    @event.listens_for(engine, "do_connect")
+    def _on_connect(_dialect, _record, _args, params):
+        for key, value in _PG_WAITS.items():
+            params.setdefault(key, value)  # what the URL sets wins
 
 
 def _configure_sqlite(engine: Engine, read_only: bool) -> None:

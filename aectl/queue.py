@@ -220,20 +220,25 @@ def finish(engine: Engine, job: ClaimedJob, result: Any, provenance: dict | None
                               .values(state="done", finished_at=db_now(), lease_expires=None,
                                       error=None)).rowcount
         if marked != 1:
-            # Leaving the block commits nothing: no row was changed. A call retried after the
-            # database went away during its COMMIT finds its own result already recorded.
-            return _done_by(conn, job)
+            return False  # leaving the block commits nothing: no row was changed
         conn.execute(insert(Result.__table__), [summary])
         if curve:
             conn.execute(insert(Evaluation.__table__), curve)
     return True
 
 
-def _done_by(conn: Connection, job: ClaimedJob) -> bool:
-    """The job is done, and by this claim: only its own finish can have made it so (the fence)."""
-    return conn.execute(select(jobs.c.id).where(jobs.c.id == job.id, jobs.c.state == "done",
-                                                jobs.c.worker == job.worker,
-                                                jobs.c.attempts == job.attempts)).first() is not None
+def ended_by(engine: Engine, job: ClaimedJob, state: str) -> bool:
+    """Whether the job is ``state`` ('done' or 'failed') under this claim's worker and attempt.
+
+    A finish or fail_job that the database lost contact with during its COMMIT may have committed:
+    retried, it is refused by the fence, and this says the work is there already. Only this claim's
+    finish can make a job done under it; 'failed' may also come from a reclaim that used up the
+    attempts, which leaves the job failed all the same.
+    """
+    with engine.connect() as conn:
+        return conn.execute(select(jobs.c.id).where(jobs.c.id == job.id, jobs.c.state == state,
+                                                    jobs.c.worker == job.worker,
+                                                    jobs.c.attempts == job.attempts)).first() is not None
 
 
 def fail_job(engine: Engine, job: ClaimedJob, error: str, traceback: str | None = None) -> bool:

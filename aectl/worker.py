@@ -307,7 +307,8 @@ def run_job(engine, jobs: list[queue.ClaimedJob], worker_id: str, options: Worke
         message = f"{type(error).__name__}: {error}"
         outcomes = []
         for job in jobs:
-            failed = db.call("fail", queue.fail_job, engine, job, message, traceback.format_exc())
+            failed = (db.call("fail", queue.fail_job, engine, job, message, traceback.format_exc())
+                      or db.call("fail", queue.ended_by, engine, job, "failed"))
             if failed and store is not None:
                 store.remove(job.id)
             outcomes.append("failed")
@@ -326,8 +327,9 @@ def record(engine, job: queue.ClaimedJob, config, result, worker_id: str, log: C
     """Write one finished job's result ('done'), or report that its claim was lost ('lost')."""
     where = describe(job)
     resumed_at = getattr(result, "resumed_at", [])
-    if not db.call("finish", queue.finish, engine, job, result,
-                   provenance(worker_id, job, resumed_at, trained_with)):
+    if not (db.call("finish", queue.finish, engine, job, result,
+                    provenance(worker_id, job, resumed_at, trained_with))
+            or db.call("finish", queue.ended_by, engine, job, "done")):
         log(f"{where}: finished but its lease was lost; result discarded")
         return "lost"
     if store is not None:

@@ -14,6 +14,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import socket
 import sqlite3
 import threading
@@ -260,18 +261,49 @@ def test_an_outage_past_the_limit_ends_the_worker_with_one_error(tmp_path, fake_
     assert len(started) == 1 and "(heartbeat: database is locked)" in started[0] and ended == []
 
 
-# -- finish is idempotent for its own claim --------------------------------------------------------
-def test_finish_retried_after_its_commit_landed_counts_once(url, tmp_path):
+# -- a finish whose COMMIT reply was lost ----------------------------------------------------------
+def test_a_finish_retried_after_its_commit_landed_is_recognised_and_counted_once(url, tmp_path):
     create_sweep(url, tmp_path, BIMODAL.format(runs=1))
     engine = make_engine(url)
     job = queue.claim(engine, "me:1:abc", 60.0)
+    assert not queue.ended_by(engine, job, "done")
     assert queue.finish(engine, job, fake_result()) is True
-    assert queue.finish(engine, job, fake_result()) is True           # the reply was lost: ours already
+    assert queue.finish(engine, job, fake_result()) is False          # the retry is fenced ...
+    assert queue.ended_by(engine, job, "done")                        # ... and finds its own result
     stale = queue.ClaimedJob(job.id, job.config_id, job.seed, job.attempts - 1, job.worker, job.spec)
-    assert queue.finish(engine, stale, fake_result()) is False        # an older claim is still fenced
+    other = dataclasses.replace(job, worker="other:2:def")
+    assert not queue.ended_by(engine, stale, "done") and not queue.ended_by(engine, other, "done")
+    assert not queue.ended_by(engine, job, "failed")
     with engine.connect() as conn:
         assert conn.execute(select(func.count()).select_from(Result)).scalar_one() == 1
         assert conn.execute(select(func.count()).select_from(Evaluation)).scalar_one() == 2
+    engine.dispose()
+
+
+def test_a_worker_whose_finish_lost_its_reply_counts_the_job_done_once(tmp_path, fake_runs, monkeypatch):
+    from aectl.checkpoint import CheckpointStore
+
+    url = one_job(tmp_path)
+    store = CheckpointStore(tmp_path / "one.db.checkpoints")
+    store.save(1, {"t": 5})
+    real_finish, calls = queue.finish, []
+
+    def commit_then_lose_the_reply(*args, **kwargs):
+        calls.append(real_finish(*args, **kwargs))
+        if len(calls) == 1:  # committed, then the server went away before saying so
+            raise OperationalError("COMMIT", {}, Exception("server closed the connection unexpectedly"),
+                                   connection_invalidated=True)
+        return calls[-1]
+
+    monkeypatch.setattr(queue, "finish", commit_then_lose_the_reply)
+    fake_runs(lambda config, seed, **_: fake_result())
+    outcomes, lines = _loop(url)
+    assert calls == [True, False]                                    # retried, and fenced
+    assert outcomes == {"done": 1, "failed": 0, "released": 0, "lost": 0}
+    assert not store.path(1).exists()                                # a done job's checkpoint goes
+    engine = create_engine(url)
+    with engine.connect() as conn:
+        assert conn.execute(select(func.count()).select_from(Result)).scalar_one() == 1
     engine.dispose()
 
 
