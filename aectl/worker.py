@@ -393,7 +393,7 @@ def work_loop(options: WorkerOptions, stop: StopRequest, slots: JobSlots, tally:
             jobs = claim_with_variants(engine, job, options, slots, db)
             for outcome in run_job(engine, jobs, worker_id, options, should_stop, log, store, db):
                 tally.add(outcome)
-    except SQLAlchemyError as error:  # the server went away, or a lock wait ran out
+    except SQLAlchemyError as error:  # not an outage (those are retried): say what failed, in one line
         raise DatabaseError(f"worker lost the database: {str(error).splitlines()[0]}") from None
     finally:
         engine.dispose()
