@@ -26,7 +26,7 @@ from sqlalchemy.exc import IntegrityError, OperationalError
 
 import pg_cluster
 from aectl import db, queue
-from aectl.db import Config, DatabaseError, Evaluation, Job, Result, make_engine
+from aectl.db import DatabaseError, Evaluation, Job, Result, make_engine
 from aectl.outages import GaveUp, Outages, is_transient
 from test_faults import BIMODAL, Worker, _loop, create_sweep, environment, held_jobs
 
@@ -71,8 +71,8 @@ def short_busy_timeout(monkeypatch):
     monkeypatch.setattr(db, "SQLITE_BUSY_TIMEOUT_S", 0.1)
 
 
-def outage_lines(text_: str) -> tuple[list[str], list[str]]:
-    lines = text_.splitlines()
+def outage_lines(log: str) -> tuple[list[str], list[str]]:
+    lines = log.splitlines()
     return ([line for line in lines if "database unreachable (" in line],
             [line for line in lines if "database back after" in line])
 
@@ -357,23 +357,10 @@ def test_writing_commands_under_a_held_lock_say_so_in_one_line(command, tmp_path
 
 
 # -- the PostgreSQL server killed under two workers ------------------------------------------------
-OUTAGE = """
-name = "outage"
-runs = 2
-
-[[experiments]]
-label = "AE"
-agent = "ae"
-env = "Bimodal"
-
-[experiments.params]
-actor_lr = [1e-3, 1e-2]
-expert_lr = [1e-2, 1e-1]
-
-[experiments.protocol]
-train_steps = 60
-eval_every = 20
-"""
+# Eight jobs (2 x 2 settings, 2 runs) of 60 steps: the faults sweep, smaller and a little longer.
+OUTAGE = (BIMODAL.format(runs=2).replace("[1e-4, 1e-3, 1e-2]", "[1e-3, 1e-2]")
+          .replace("[1e-3, 1e-2, 1e-1, 1.0]", "[1e-2, 1e-1]")
+          .replace("train_steps = 20", "train_steps = 60").replace("eval_every = 10", "eval_every = 20"))
 
 
 @pytest.fixture

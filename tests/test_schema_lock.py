@@ -19,22 +19,10 @@ import pytest
 from sqlalchemy import create_engine, func, inspect, select
 
 from aectl.db import Base, Job, SchemaInfo, Sweep, init_schema, make_engine
+from test_faults import BIMODAL
 
 AECTL = shutil.which("aectl") or str(Path(sys.executable).with_name("aectl"))
 
-SWEEP = """
-name = "race"
-runs = 3
-
-[[experiments]]
-label = "AE"
-agent = "ae"
-env = "Bimodal"
-
-[experiments.params]
-actor_lr = [1e-3, 1e-2]
-expert_lr = [1e-2, 1e-1]
-"""
 
 
 def create_at_once(url: str, creators: int) -> list[BaseException]:
@@ -83,7 +71,7 @@ def test_concurrent_schema_creation_all_succeed_once(backend, tmp_path, request)
 @pytest.mark.postgres
 def test_sweep_create_processes_at_once_on_a_fresh_postgres_schema(tmp_path, pg_url):
     path = tmp_path / "race.toml"
-    path.write_text(SWEEP)
+    path.write_text(BIMODAL.format(runs=2))                       # 12 settings, 2 runs each
     env = {key: value for key, value in os.environ.items() if key != "AECTL_DB"}
     creators = [subprocess.Popen([AECTL, "sweep", "create", str(path), "--db", pg_url], env=env, text=True,
                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE) for _ in range(4)]
@@ -92,10 +80,10 @@ def test_sweep_create_processes_at_once_on_a_fresh_postgres_schema(tmp_path, pg_
     for stdout, stderr in outputs:
         assert "Traceback" not in stderr and "error" not in stderr, stderr
         # Which of them created the sweep and which found it is a matter of timing: not asserted.
-        assert re.match(r"sweep race (created|updated|unchanged): 4 configs \(\d new\), 12 jobs", stdout), stdout
+        assert re.match(r"sweep faults (created|updated|unchanged): 12 configs \(\d+ new\), 24 jobs", stdout), stdout
     engine = create_engine(pg_url)
     with engine.connect() as conn:
         assert conn.execute(select(func.count()).select_from(Sweep)).scalar_one() == 1
         seeds = conn.execute(select(Job.config_id, Job.seed)).all()
     engine.dispose()
-    assert len(seeds) == len(set(seeds)) == 12                   # 4 settings x 3 runs, each once
+    assert len(seeds) == len(set(seeds)) == 24                   # 12 settings x 2 runs, each once
