@@ -244,3 +244,19 @@ def test_cli_user_errors_are_one_line(built, tmp_path):
     finally:
         busy.close()
     assert not (tmp_path / "missing.db").exists()
+
+
+@pytest.mark.postgres
+def test_postgres_gives_the_same_answers(built, pg_url, tmp_path):
+    """The same rows on PostgreSQL: the same counts, running jobs (no step column) and curves."""
+    other = built_db.build(pg_url, tmp_path)
+    with client_of(built.url) as lite, client_of(other.url) as pg:
+        a, b = lite.get("/api/sweeps").json(), pg.get("/api/sweeps").json()
+        assert [s["totals"] for s in a["sweeps"]] == [s["totals"] for s in b["sweeps"]]
+        assert [s["groups"] for s in a["sweeps"]] == [s["groups"] for s in b["sweeps"]]
+        running = pg.get("/api/running").json()
+        assert running["step_known"] is False and len(running["jobs"]) == 2
+        a, b = (c.get("/api/curves", params={"sweep": SWEEP}).json() for c in (lite, pg))
+        for x, y in zip(a["series"], b["series"]):
+            assert x["label"] == y["label"] and x["steps"] == y["steps"]
+            np.testing.assert_allclose(x["mean"], y["mean"], rtol=1e-12)

@@ -47,7 +47,7 @@ PAGES = {  # path -> (title, what the page shows, whether it draws plots)
     "/sensitivity": ("Sensitivity", "sensitivity", True),
     "/best": ("Best settings", "best", False),
     "/figures": ("Figures of the study", "figures", False),
-    "/figure": ("Figure", "figure", False),
+    "/figure": ("Figure", "figure", False),   # its title is "Figure ID"
 }
 
 
@@ -117,6 +117,7 @@ def create_app(engine: Engine, refresh_s: float = DEFAULT_REFRESH_S) -> Starlett
         Route("/api/figures", lambda request: _json(lambda: {"figures": results.figure_catalogue()})),
         Route("/api/figure", about_results("figure", figure_of, results.thesis_figure)),
         Route("/static/{name}", static),
+        Route("/favicon.ico", lambda request: Response(status_code=204)),
     ]
     return Starlette(routes=routes, middleware=[Middleware(GZipMiddleware, minimum_size=2000)])
 
@@ -135,7 +136,7 @@ def _json(compute: Callable[[], dict]) -> Response:
 def render_page(title: str, kind: str, plots: bool, params: dict[str, str], refresh_s: float) -> str:
     """The shell of a page: navigation, an empty main element, and the scripts that fill it."""
     subject = params.get("sweep") or params.get("id") or ""
-    heading = f"{title}: {subject}" if subject else title
+    heading = f"Figure {subject}" if kind == "figure" else f"{title}: {subject}" if subject else title
     links = [("/", "Sweeps"), ("/running", "Running jobs"), ("/figures", "Figures")]
     nav = "".join(f'<a href="{href}">{html.escape(text)}</a>' for href, text in links)
     scripts = ('<script src="/static/plotly.min.js"></script>' if plots else "") + \

@@ -21,7 +21,8 @@ from aectl.reports.curves import default_per_run_lines, default_window, learning
 from aectl.reports.data import VARIANT_KEYS, load_curves
 from aectl.reports.selection import (PANEL_TITLES, Variant, best_settings, sensitivity, setting_scores,
                                      shortfalls, variants)
-from aectl.reports.tables import Table, best_params_table, curves_table, sensitivity_tables
+from aectl.reports.tables import (Table, best_params_table, curves_table, format_sci, format_value,
+                                  sensitivity_tables)
 from aectl.reports.uncertainty import Interval
 
 
@@ -104,8 +105,11 @@ def sensitivities(engine: Engine, sweep: str, interval: Interval | None = None) 
                            "low": numbers(mine["ci_low"]), "high": numbers(mine["ci_high"]),
                            "diverged": mine["diverged"].astype(int).tolist(), "runs": mine["runs"].astype(int).tolist(),
                            "config_ids": mine["config_id"].tolist()})
+        ticks = sorted(set(values), key=float if numeric else str)
         panels.append({"env": env, "panel": panel, "title": f"{env}: {PANEL_TITLES.get(panel, panel.replace('_', ' '))}",
-                       "log_x": numeric and all(float(v) > 0 for v in values), "series": series})
+                       "log_x": numeric and all(float(v) > 0 for v in values), "series": series,
+                       "ticks": {"values": [_plain_value(v) for v in ticks],
+                                 "labels": [format_sci(v) if panel.endswith("_lr") else format_value(v) for v in ticks]}})
     made = sensitivity_tables(sens, chosen, interval, "best", study.scale_of(chosen))
     return {"sweep": sweep, "band": interval.describe(), "scale": study.scale_of(chosen), "panels": panels,
             "tables": [table_json(t) for t in made], "warnings": warnings}
@@ -139,9 +143,12 @@ def thesis_figure(engine: Engine, figure_id: str) -> dict[str, Any]:
     """A figure of the study drawn as `aectl report figure ID --allow-partial` draws it, as SVG."""
     from aectl.reports.catalogue import draw_figure
 
+    import matplotlib
+
     drawn = draw_figure(engine, figure_id, allow_partial=True)
     buffer = io.StringIO()
-    drawn.figure.savefig(buffer, format="svg", bbox_inches="tight")
+    with matplotlib.rc_context({"svg.fonttype": "none"}):   # text as text: smaller, and selectable
+        drawn.figure.savefig(buffer, format="svg", bbox_inches="tight")
     return {"id": figure_id, "title": drawn.spec.title, "caption": drawn.spec.caption, "scale": drawn.scale,
             "svg": buffer.getvalue(), "missing": drawn.missing, "warnings": drawn.warnings,
             "tables": [table_json(t) for t in drawn.tables]}

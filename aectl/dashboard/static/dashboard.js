@@ -31,6 +31,11 @@
     return node;
   }
 
+  // Replace the page's content; absent parts (null) are left out.
+  function show(...nodes) {
+    content.replaceChildren(...nodes.flat().filter((n) => n !== null && n !== undefined));
+  }
+
   function query(extra) {
     const all = Object.assign({}, params, extra || {});
     const pairs = Object.entries(all).filter(([, v]) => v !== null && v !== undefined && v !== "");
@@ -103,7 +108,7 @@
 
   render.sweeps = function (data) {
     if (!data.sweeps.length) {
-      content.replaceChildren(el("p", { text: "no sweeps yet; create one with `aectl sweep create PRESET_OR_FILE`" }));
+      show(el("p", { text: "no sweeps yet; create one with `aectl sweep create PRESET_OR_FILE`" }));
       return;
     }
     const overall = el("section", { class: "overall" }, lines(data.summary, "summary"));
@@ -126,12 +131,12 @@
         progressBar(sweep.totals, sweep.jobs, { class: "bar big", "data-sweep": sweep.name }), totals,
         lines(sweep.summary, "summary"), el("table", { class: "groups" }, el("thead", {}, head), el("tbody", {}, rows)), failures);
     });
-    content.replaceChildren(overall, ...sections);
+    show(overall, ...sections);
   };
 
   render.running = function (data) {
     if (!data.jobs.length) {
-      content.replaceChildren(el("p", { class: "empty", text: "no job is running" }));
+      show(el("p", { class: "empty", text: "no job is running" }));
       return;
     }
     const columns = ["job", "sweep / label", "agent", "env", "seed", "worker", "host", "step / total", "elapsed", "lease left", "attempt"];
@@ -153,7 +158,7 @@
     });
     const note = data.step_known ? null :
       el("p", { class: "note", text: "This database does not record a running job's step (its schema predates it); step shows —." });
-    content.replaceChildren(el("p", { text: `${data.jobs.length} running` }), el("table", {}, el("thead", {}, head), el("tbody", {}, rows)), note);
+    show(el("p", { text: `${data.jobs.length} running` }), el("table", {}, el("thead", {}, head), el("tbody", {}, rows)), note);
   };
 
   function plotArea(id) {
@@ -190,11 +195,11 @@
                       hovertemplate: `${s.name}<br>step %{x}: mean %{y:.4g} over %{customdata} runs<extra></extra>` });
       }
       const smoothing = [...new Set(data.series.filter((x) => x.env === env).map((x) => x.window))].filter((w) => w > 1);
-      plot(node, traces, { title: { text: `${env}: best setting of each variant` + (smoothing.length ? `, moving average of ${smoothing.join("/")}` : "") },
+      plot(node, traces, { showlegend: true, title: { text: `${env}: best setting of each variant` + (smoothing.length ? `, moving average of ${smoothing.join("/")}` : "") },
                            xaxis: { title: { text: "Training steps" } }, yaxis: { title: { text: "Mean evaluation return" } } });
       return node;
     });
-    content.replaceChildren(el("p", { class: "note", text: `Dark line: mean over runs; shaded: ${data.band}; faint lines: each run. At ${data.scale}. Click a legend entry to hide a variant.` }),
+    show(el("p", { class: "note", text: `Dark line: mean over runs; shaded: ${data.band}; faint lines: each run. At ${data.scale}. Click a legend entry to hide a variant.` }),
       warnings(data.warnings), ...panels, table(data.table, { name: "curves" }));
   };
 
@@ -220,29 +225,32 @@
                         marker: { symbol: "triangle-down", size: 11, color: c }, hovertemplate: `${s.name}<br>${s.param} = %{x}: diverged<extra></extra>` });
         }
       }
-      plot(node, traces, { title: { text: panel.title }, xaxis: { title: { text: panel.series[0].param }, type: panel.log_x ? "log" : "-" },
+      plot(node, traces, { title: { text: panel.title }, showlegend: true,
+                           xaxis: { title: { text: panel.series[0].param }, type: panel.log_x ? "log" : "-",
+                                    tickvals: panel.ticks.values, ticktext: panel.ticks.labels },
                            yaxis: { title: { text: "Mean evaluation return (area under curve)" } } });
       return node;
     });
-    content.replaceChildren(el("p", { class: "note", text: `For each value, the best setting over the other swept parameters; bars: ${data.band}. At ${data.scale}.` }),
+    show(el("p", { class: "note", text: `For each value, the best setting over the other swept parameters; bars: ${data.band}. At ${data.scale}.` }),
       warnings(data.warnings), ...panels, ...data.tables.map((t) => table(t, { name: "sensitivity" })));
   };
 
   render.best = function (data) {
-    content.replaceChildren(warnings(data.warnings), table(data.table, { name: "best" }),
+    show(warnings(data.warnings), table(data.table, { name: "best" }),
       data.compare ? table(data.compare, { name: "compare" }) : el("p", { class: "note", text: "The study has no best-settings table for these variants." }));
   };
 
   render.figures = function (data) {
-    content.replaceChildren(el("ul", { class: "figure-list" }, data.figures.map((f) =>
+    show(el("ul", { class: "figure-list" }, data.figures.map((f) =>
       el("li", {}, el("a", { href: "/figure?id=" + encodeURIComponent(f.id), text: `Figure ${f.id}` }), ` (${f.kind}, ${f.envs.join(", ")}): ${f.title}`))));
   };
 
   render.figure = function (data) {
     const svg = el("div", { class: "svg" });
     svg.innerHTML = data.svg;   // drawn by aectl's own matplotlib code, served by this server
-    content.replaceChildren(el("p", { class: "note", text: `${data.title} (${data.scale}). ${data.caption || ""}` }),
-      data.missing.length ? el("div", { class: "warnings" }, el("div", { text: "partial: " + data.missing.join("; ") })) : null,
+    show(el("p", { class: "note", text: `${data.title} (${data.scale}). ${data.caption || ""}` }),
+      data.missing.length ? el("div", { class: "warnings" }, el("div", { text: "Partial: what the figure lacks" }),
+        el("ul", {}, data.missing.map((m) => el("li", { text: m })))) : null,
       warnings(data.warnings), svg, ...data.tables.map((t) => table(t, { name: "figure" })));
   };
 
@@ -261,10 +269,10 @@
       const data = await response.json();
       if (!response.ok) {
         say(data.error || `the server answered ${response.status}`);
-        content.replaceChildren();
+        show();
       } else if (data.notice) {
         say(null);
-        content.replaceChildren(el("p", { class: "notice", text: data.notice }));
+        show(el("p", { class: "notice", text: data.notice }));
       } else {
         say(null);
         if (!data.unchanged) {
