@@ -1,0 +1,123 @@
+"""How fast does `aectl dashboard` answer on a database the size of the whole Bimodal chapter?
+
+    python benchmarks/dashboard.py [--db PATH] [--repeat 5] [--runs 30]
+
+Builds (or, with --db naming an existing file, reuses) the synthetic 35,700-run database of
+benchmarks/reports.py, starts `aectl dashboard` on a free loopback port as a user would, and times
+over HTTP, as a browser asks:
+
+    the sweeps page's data (/api/sweeps), computed afresh on every poll;
+    the running jobs (/api/running);
+    each sweep's learning curves (/api/curves) the first time (computed by the reports), then a
+    poll while nothing finished (answered "unchanged" from the cache), and the computation alone
+    in-process (the cache bypassed), which is what a page costs each time a job finishes;
+    the same for the sensitivity page.
+
+Prints medians of --repeat requests, the answers' sizes and the load average (the machine is
+shared: compare numbers taken at similar loads).
+"""
+
+from __future__ import annotations
+
+from _standalone import HERE  # first: takes this folder off sys.path (see benchmarks/_standalone.py)
+
+import argparse  # noqa: E402
+import importlib.util  # noqa: E402
+import json  # noqa: E402
+import os  # noqa: E402
+import re  # noqa: E402
+import shutil  # noqa: E402
+import statistics  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+import tempfile  # noqa: E402
+import time  # noqa: E402
+import urllib.parse  # noqa: E402
+import urllib.request  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+
+def chapter_database(path: Path, runs: int) -> None:
+    """benchmarks/reports.py's builder (imported by path: this folder is not on sys.path)."""
+    spec = importlib.util.spec_from_file_location("reports_benchmark", HERE / "reports.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    info = module.build(path, runs)
+    print(f"built {info['runs']:,} runs of {info['configs']:,} configs, {info['evaluations']:,} evaluation rows "
+          f"in {info['build_s']:.0f} s")
+
+
+def get(url: str) -> tuple[float, bytes]:
+    started = time.perf_counter()
+    with urllib.request.urlopen(url, timeout=600) as response:
+        body = response.read()
+    return time.perf_counter() - started, body
+
+
+def median_of(fn, repeat: int) -> float:
+    return statistics.median(fn() for _ in range(repeat))
+
+
+def start_dashboard(url: str) -> tuple[subprocess.Popen, str]:
+    aectl = shutil.which("aectl") or str(Path(sys.executable).with_name("aectl"))
+    process = subprocess.Popen([aectl, "dashboard", "--db", url, "--port", "0"], stdout=subprocess.PIPE, text=True)
+    found = re.search(r"open (http://\S+/)", process.stdout.readline())
+    if not found:
+        process.kill()
+        raise SystemExit("aectl dashboard did not announce an address")
+    return process, found.group(1)
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--db", type=Path, help="database file: reused if it exists, else built there")
+    parser.add_argument("--runs", type=int, default=30, help="runs per configuration when building (the chapter: 30)")
+    parser.add_argument("--repeat", type=int, default=5)
+    args = parser.parse_args(argv)
+
+    work = Path(tempfile.mkdtemp(prefix="aectl-dashboard-bench-"))
+    path = args.db or work / "bimodal-chapter.db"
+    if not path.exists():
+        chapter_database(path, args.runs)
+    url = f"sqlite:///{path}"
+    from aectl.dashboard import results
+    from aectl.reports import open_database
+
+    engine = open_database(url)
+    process, base = start_dashboard(url)
+    try:
+        print(f"load average before: {', '.join(f'{x:.2f}' for x in os.getloadavg())} on {os.cpu_count()} cores")
+        print(f"| request (median of {args.repeat}) | seconds | answer |")
+        print("|---|---:|---:|")
+        for name in ("sweeps", "running"):
+            size = len(get(base + f"api/{name}")[1])
+            print(f"| `/api/{name}` | {median_of(lambda: get(base + f'api/{name}')[0], args.repeat):.3f} | "
+                  f"{size / 1e3:,.0f} kB |", flush=True)
+        sweeps = [s["name"] for s in json.loads(get(base + "api/sweeps")[1])["sweeps"]]
+        for page, compute in (("curves", results.curves), ("sensitivity", results.sensitivities)):
+            for sweep in sweeps:
+                address = base + f"api/{page}?" + urllib.parse.urlencode({"sweep": sweep})
+                first, body = get(address)
+                version = json.loads(body)["version"]
+                unchanged = median_of(lambda: get(address + "&" + urllib.parse.urlencode({"since": version}))[0],
+                                      args.repeat)
+                computed = median_of(lambda: _timed(compute, engine, sweep), max(1, args.repeat // 2))
+                print(f"| `/api/{page}?sweep={sweep}`: first / unchanged poll / recomputed in-process | "
+                      f"{first:.3f} / {unchanged:.3f} / {computed:.3f} | {len(body) / 1e3:,.0f} kB |", flush=True)
+        print(f"load average after: {', '.join(f'{x:.2f}' for x in os.getloadavg())}")
+    finally:
+        process.terminate()
+        process.wait(30)
+        engine.dispose()
+        if args.db is None:
+            shutil.rmtree(work, ignore_errors=True)
+
+
+def _timed(fn, *args) -> float:
+    started = time.perf_counter()
+    fn(*args)
+    return time.perf_counter() - started
+
+
+if __name__ == "__main__":
+    main()
