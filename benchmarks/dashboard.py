@@ -6,6 +6,7 @@ Builds (or, with --db naming an existing file, reuses) the synthetic 35,700-run 
 benchmarks/reports.py, starts `aectl dashboard` on a free loopback port as a user would, and times
 over HTTP, as a browser asks:
 
+    `aectl status`'s own counting in-process, the baseline the sweeps page builds on;
     the sweeps page's data (/api/sweeps), computed afresh on every poll;
     the running jobs (/api/running);
     each sweep's learning curves (/api/curves) the first time (computed by the reports), then a
@@ -80,6 +81,7 @@ def main(argv=None) -> None:
     if not path.exists():
         chapter_database(path, args.runs)
     url = f"sqlite:///{path}"
+    from aectl.commands.status import read_status
     from aectl.dashboard import results
     from aectl.reports import open_database
 
@@ -89,10 +91,12 @@ def main(argv=None) -> None:
         print(f"load average before: {', '.join(f'{x:.2f}' for x in os.getloadavg())} on {os.cpu_count()} cores")
         print(f"| request (median of {args.repeat}) | seconds | answer |")
         print("|---|---:|---:|")
+        status = median_of(lambda: _timed(read_status, engine, None), args.repeat)
+        print(f"| `aectl status`'s counting (read_status, in-process), the baseline | {status:.3f} | |")
         for name in ("sweeps", "running"):
             size = len(get(base + f"api/{name}")[1])
-            print(f"| `/api/{name}` | {median_of(lambda: get(base + f'api/{name}')[0], args.repeat):.3f} | "
-                  f"{size / 1e3:,.0f} kB |", flush=True)
+            took = median_of(lambda: get(base + f'api/{name}')[0], args.repeat)
+            print(f"| `/api/{name}` | {took:.3f} ({took / status:.1f}x the baseline) | {size / 1e3:,.0f} kB |", flush=True)
         sweeps = [s["name"] for s in json.loads(get(base + "api/sweeps")[1])["sweeps"]]
         for page, compute in (("curves", results.curves), ("sensitivity", results.sensitivities)):
             for sweep in sweeps:

@@ -129,13 +129,20 @@ def load_curves(engine: Engine, job_ids: Iterable[int]) -> pd.DataFrame:
                 select(Evaluation.job_id, Evaluation.step, Evaluation.mean)
                 .where(Evaluation.job_id.in_(chunk))
                 .order_by(Evaluation.job_id, Evaluation.idx)).all()
-            frames.append(pd.DataFrame(rows, columns=["job_id", "step", "mean"]))
+            frames.append(frame_of(rows, ["job_id", "step", "mean"]))
     if not frames:
         return pd.DataFrame({"job_id": pd.Series(dtype=int), "step": pd.Series(dtype=int),
                              "mean": pd.Series(dtype=float)})
     curves = pd.concat(frames, ignore_index=True)
     curves["mean"] = pd.to_numeric(curves["mean"], errors="coerce").astype(float)
     return curves
+
+
+def frame_of(rows, columns: list[str]) -> pd.DataFrame:
+    """A DataFrame of query rows. The rows are made plain tuples first: pandas probes every
+    SQLAlchemy Row for namedtuple fields, and each probe raises and catches an exception inside
+    SQLAlchemy (about 9x slower on the 70,000 evaluation rows of a chapter's curves)."""
+    return pd.DataFrame([tuple(row) for row in rows], columns=columns)
 
 
 # -- queries ------------------------------------------------------------------------------------
@@ -170,8 +177,8 @@ def _members(conn, selection: Selection) -> pd.DataFrame:
              .join(Sweep, Sweep.id == SweepMember.sweep_id)
              .join(Config, Config.id == SweepMember.config_id)
              .where(*_filters(selection)))
-    members = pd.DataFrame(conn.execute(query).all(),
-                           columns=["sweep", "env", "label", "config_id", "agent", "planned", "spec"])
+    members = frame_of(conn.execute(query).all(),
+                       columns=["sweep", "env", "label", "config_id", "agent", "planned", "spec"])
     if members.empty:
         raise ReportError(_nothing_matches(conn, selection))
     members["planned"] = members["planned"].astype(int)
@@ -207,8 +214,8 @@ def _runs(conn, selection: Selection) -> pd.DataFrame:
              .join(Job, and_(Job.config_id == SweepMember.config_id, Job.seed < SweepMember.runs))
              .join(Result, Result.job_id == Job.id)
              .where(Job.state == "done", *_filters(selection)))
-    runs = pd.DataFrame(conn.execute(query).all(),
-                        columns=["sweep", "env", "label", "config_id", "seed", "job_id", "score", "diverged"])
+    runs = frame_of(conn.execute(query).all(),
+                    columns=["sweep", "env", "label", "config_id", "seed", "job_id", "score", "diverged"])
     runs["score"] = pd.to_numeric(runs["score"], errors="coerce").astype(float)
     runs["diverged"] = runs["diverged"].fillna(False).astype(bool)
     runs["seed"] = runs["seed"].astype(int)
