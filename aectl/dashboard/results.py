@@ -17,8 +17,9 @@ import numpy as np
 from sqlalchemy.engine import Engine
 
 from aectl.reports import Selection, load_study
-from aectl.reports.curves import default_per_run_lines, default_window, learning_curve
+from aectl.reports.curves import default_window, learning_curve
 from aectl.reports.data import VARIANT_KEYS, load_curves
+from aectl.reports.figures import SMALL_MULTIPLES_COLUMNS, SMALL_MULTIPLES_FROM
 from aectl.reports.selection import (PANEL_TITLES, Variant, best_settings, sensitivity, setting_scores,
                                      shortfalls, variants)
 from aectl.reports.tables import (Table, best_params_table, curves_table, format_sci, format_value,
@@ -77,7 +78,7 @@ def curves(engine: Engine, sweep: str, interval: Interval | None = None) -> dict
                                 for seed, (steps, values) in curve.runs.items()]})
     envs = list(dict.fromkeys(v.env for v in chosen))
     return {"sweep": sweep, "band": interval.describe(), "scale": study.scale_of(chosen), "envs": envs,
-            "runs_by_default": {env: default_per_run_lines(env) for env in envs},
+            "small_multiples_from": SMALL_MULTIPLES_FROM, "small_multiples_columns": SMALL_MULTIPLES_COLUMNS,
             "series": series, "table": table_json(curves_table(study, drawn)), "warnings": warnings}
 
 

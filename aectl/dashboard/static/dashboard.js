@@ -167,36 +167,65 @@
     return node;
   }
 
+  // Plots are drawn once their nodes are on the page (Plotly sizes a plot from its node), so
+  // a renderer queues them here and draws them after show().
+  let queued = [];
+
   function plot(node, traces, layout) {
     const base = { margin: { l: 60, r: 20, t: 40, b: 50 }, hovermode: "closest", uirevision: "keep",
                    legend: { orientation: "v" }, font: { size: 12 } };
-    window.Plotly.react(node, traces, Object.assign(base, layout), { responsive: true, displaylogo: false });
+    queued.push(() => window.Plotly.react(node, traces, Object.assign(base, layout), { responsive: true, displaylogo: false }));
+  }
+
+  function drawQueued() {
+    const draws = queued;
+    queued = [];
+    draws.forEach((draw) => draw());
+  }
+
+  // One variant's traces: its runs faint, its band, its mean (a legend entry hides all three).
+  function curveTraces(s, c, axes) {
+    const traces = s.runs.map((run) => Object.assign({ x: run.steps, y: run.values, mode: "lines",
+      line: { color: fade(c, 0.18), width: 0.8 }, legendgroup: s.name, showlegend: false, name: `${s.name} seed ${run.seed}`,
+      hovertemplate: `${s.name}, seed ${run.seed}<br>step %{x}: %{y:.4g}<extra></extra>` }, axes));
+    traces.push(Object.assign({ x: s.steps, y: s.low, mode: "lines", line: { width: 0 }, legendgroup: s.name, showlegend: false,
+                                hoverinfo: "skip", name: `${s.name} band` }, axes));
+    traces.push(Object.assign({ x: s.steps, y: s.high, mode: "lines", line: { width: 0 }, fill: "tonexty", fillcolor: fade(c, 0.3),
+                                legendgroup: s.name, showlegend: false, hoverinfo: "skip", name: `${s.name} band` }, axes));
+    const runs = `${s.runs.length} run${s.runs.length === 1 ? "" : "s"}` + (s.diverged ? `, ${s.diverged} diverged` : "");
+    traces.push(Object.assign({ x: s.steps, y: s.mean, mode: s.steps.length < 3 ? "lines+markers" : "lines", line: { color: c, width: 2.2 },
+                                legendgroup: s.name, name: `${s.name} (${runs})`, customdata: s.count,
+                                hovertemplate: `${s.name}<br>step %{x}: mean %{y:.4g} over %{customdata} runs<extra></extra>` }, axes));
+    return traces;
   }
 
   render.curves = function (data) {
     const color = colorOf(data.series.map((s) => s.name));
     const panels = data.envs.map((env) => {
       const node = plotArea("curves-" + env);
-      const traces = [];
-      for (const s of data.series.filter((x) => x.env === env)) {
-        const c = color(s.name);
-        for (const run of s.runs) {
-          traces.push({ x: run.steps, y: run.values, mode: "lines", line: { color: fade(c, 0.25), width: 1 },
-                        legendgroup: s.name, showlegend: false, name: `${s.name} seed ${run.seed}`,
-                        hovertemplate: `${s.name}, seed ${run.seed}<br>step %{x}: %{y:.4g}<extra></extra>` });
-        }
-        traces.push({ x: s.steps, y: s.low, mode: "lines", line: { width: 0 }, legendgroup: s.name, showlegend: false,
-                      hoverinfo: "skip", name: `${s.name} band` });
-        traces.push({ x: s.steps, y: s.high, mode: "lines", line: { width: 0 }, fill: "tonexty",
-                      fillcolor: fade(c, 0.25), legendgroup: s.name, showlegend: false, hoverinfo: "skip", name: `${s.name} band` });
-        const runs = `${s.runs.length} run${s.runs.length === 1 ? "" : "s"}` + (s.diverged ? `, ${s.diverged} diverged` : "");
-        traces.push({ x: s.steps, y: s.mean, mode: s.steps.length < 3 ? "lines+markers" : "lines", line: { color: c, width: 2.2 },
-                      legendgroup: s.name, name: `${s.name} (${runs})`, customdata: s.count,
-                      hovertemplate: `${s.name}<br>step %{x}: mean %{y:.4g} over %{customdata} runs<extra></extra>` });
+      const mine = data.series.filter((x) => x.env === env);
+      const smoothing = [...new Set(mine.map((x) => x.window))].filter((w) => w > 1);
+      const title = `${env}: best setting of each variant` + (smoothing.length ? `, moving average of ${smoothing.join("/")}` : "");
+      const xTitle = { title: { text: "Training steps" } }, yTitle = { title: { text: "Mean evaluation return" } };
+      if (mine.length < data.small_multiples_from) {
+        plot(node, mine.flatMap((s) => curveTraces(s, color(s.name), {})), { showlegend: true, title: { text: title }, xaxis: xTitle, yaxis: yTitle });
+        node.style.height = "";
+        return node;
       }
-      const smoothing = [...new Set(data.series.filter((x) => x.env === env).map((x) => x.window))].filter((w) => w > 1);
-      plot(node, traces, { showlegend: true, title: { text: `${env}: best setting of each variant` + (smoothing.length ? `, moving average of ${smoothing.join("/")}` : "") },
-                           xaxis: { title: { text: "Training steps" } }, yaxis: { title: { text: "Mean evaluation return" } } });
+      // Many variants, each with every run: a panel each on shared axes, as the reports draw them.
+      const columns = Math.min(data.small_multiples_columns, mine.length), rows = Math.ceil(mine.length / columns);
+      const layout = { showlegend: true, title: { text: title }, grid: { rows, columns, pattern: "independent", ygap: 0.3 },
+                       margin: { l: 60, r: 20, t: 90, b: 50 }, annotations: [] };
+      const traces = [];
+      mine.forEach((s, i) => {
+        const n = i === 0 ? "" : String(i + 1);
+        traces.push(...curveTraces(s, color(s.name), { xaxis: "x" + n, yaxis: "y" + n }));
+        layout["xaxis" + n] = Object.assign({ matches: "x" }, Math.floor(i / columns) === rows - 1 ? xTitle : {});
+        layout["yaxis" + n] = Object.assign({ matches: "y" }, i % columns === 0 ? yTitle : {});
+        layout.annotations.push({ text: s.name, showarrow: false, xref: `x${n} domain`, yref: `y${n} domain`, x: 0.5, y: 1.12, font: { size: 11 } });
+      });
+      node.style.height = `${140 + 230 * rows}px`;
+      plot(node, traces, layout);
       return node;
     });
     show(el("p", { class: "note", text: `Dark line: mean over runs; shaded: ${data.band}; faint lines: each run. At ${data.scale}. Click a legend entry to hide a variant.` }),
@@ -277,6 +306,7 @@
         say(null);
         if (!data.unchanged) {
           render[page](data);
+          drawQueued();
           version = data.version || null;
         }
       }
