@@ -211,10 +211,18 @@ def test_curves_page_draws_the_best_settings_and_grows_with_a_run(server, browse
     assert "2 of 4" in qt_runs(browser)
     shots(browser, "curves")
 
+    legend = [e for e in browser.find_elements(By.CSS_SELECTOR, "#curves-Bimodal .legend .traces")
+              if e.text.startswith("Actor-Expert")]
+    legend[0].find_element(By.CSS_SELECTOR, ".legendtoggle").click()     # hide Actor-Expert
+    hidden = ("return document.getElementById('curves-Bimodal').data"
+              ".filter(t => t.legendgroup === 'Actor-Expert').map(t => t.visible);")
+    wait_for(browser, lambda d: set(d.execute_script(hidden)) == {"legendonly"}, "Actor-Expert hidden")
+
     built_db.finish_running(built, "qt_opt")          # QT-Opt's best setting gains its third run
     wait_for(browser, lambda d: "3 of 4" in qt_runs(d), "the curves table to count the new run")
     qt = next(t for t in plotted(browser, "curves-Bimodal") if t["name"].startswith("QT-Opt ("))
     assert qt["name"] == "QT-Opt (3 runs)"
+    assert set(browser.execute_script(hidden)) == {"legendonly"}          # still hidden after the update
 
 
 def test_sensitivity_page_has_a_panel_per_parameter(server, browser, built, shots):

@@ -172,6 +172,9 @@
   let queued = [];
 
   function plot(node, traces, layout) {
+    // A stable uid per trace lets Plotly carry a hidden variant (a legend click) over to the next
+    // update, even when the traces before it changed in number or name.
+    traces.forEach((trace) => { trace.uid = trace.uid || trace.name; });
     const base = { margin: { l: 60, r: 20, t: 40, b: 50 }, hovermode: "closest", uirevision: "keep",
                    legend: { orientation: "v" }, font: { size: 12 } };
     queued.push(() => window.Plotly.react(node, traces, Object.assign(base, layout), { responsive: true, displaylogo: false }));
@@ -187,14 +190,15 @@
   function curveTraces(s, c, axes) {
     const traces = s.runs.map((run) => Object.assign({ x: run.steps, y: run.values, mode: "lines",
       line: { color: fade(c, 0.18), width: 0.8 }, legendgroup: s.name, showlegend: false, name: `${s.name} seed ${run.seed}`,
+      uid: `${s.name}/run/${run.seed}`,
       hovertemplate: `${s.name}, seed ${run.seed}<br>step %{x}: %{y:.4g}<extra></extra>` }, axes));
     traces.push(Object.assign({ x: s.steps, y: s.low, mode: "lines", line: { width: 0 }, legendgroup: s.name, showlegend: false,
-                                hoverinfo: "skip", name: `${s.name} band` }, axes));
+                                hoverinfo: "skip", name: `${s.name} band`, uid: `${s.name}/low` }, axes));
     traces.push(Object.assign({ x: s.steps, y: s.high, mode: "lines", line: { width: 0 }, fill: "tonexty", fillcolor: fade(c, 0.3),
-                                legendgroup: s.name, showlegend: false, hoverinfo: "skip", name: `${s.name} band` }, axes));
+                                legendgroup: s.name, showlegend: false, hoverinfo: "skip", name: `${s.name} band`, uid: `${s.name}/high` }, axes));
     const runs = `${s.runs.length} run${s.runs.length === 1 ? "" : "s"}` + (s.diverged ? `, ${s.diverged} diverged` : "");
     traces.push(Object.assign({ x: s.steps, y: s.mean, mode: s.steps.length < 3 ? "lines+markers" : "lines", line: { color: c, width: 2.2 },
-                                legendgroup: s.name, name: `${s.name} (${runs})`, customdata: s.count,
+                                legendgroup: s.name, name: `${s.name} (${runs})`, uid: `${s.name}/mean`, customdata: s.count,
                                 hovertemplate: `${s.name}<br>step %{x}: mean %{y:.4g} over %{customdata} runs<extra></extra>` }, axes));
     return traces;
   }
