@@ -14,8 +14,9 @@ over HTTP, as a browser asks:
     in-process (the cache bypassed), which is what a page costs each time a job finishes;
     the same for the sensitivity page.
 
-Prints medians of --repeat requests, the answers' sizes and the load average (the machine is
-shared: compare numbers taken at similar loads).
+Prints medians of --repeat requests: wall seconds, and the CPU seconds they cost (the server's,
+read from /proc, for a request; this process's in-process), which move far less than wall time
+with the load of a shared machine; the answers' sizes and the load average.
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ from _standalone import HERE  # first: takes this folder off sys.path (see bench
 import argparse  # noqa: E402
 import importlib.util  # noqa: E402
 import json  # noqa: E402
+import math  # noqa: E402
 import os  # noqa: E402
 import re  # noqa: E402
 import shutil  # noqa: E402
@@ -48,15 +50,37 @@ def chapter_database(path: Path, runs: int) -> None:
           f"in {info['build_s']:.0f} s")
 
 
-def get(url: str) -> tuple[float, bytes]:
-    started = time.perf_counter()
+SERVER_PID: int | None = None
+
+
+def server_cpu_s() -> float:
+    """CPU seconds the dashboard's process has used (user + system, from /proc): unlike wall time,
+    this hardly moves with how busy the machine's other processes keep its cores."""
+    if SERVER_PID is None or not Path(f"/proc/{SERVER_PID}/stat").exists():
+        return math.nan
+    fields = Path(f"/proc/{SERVER_PID}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def get(url: str) -> tuple[float, bytes, float]:
+    """(wall seconds, body, server CPU seconds) of one request."""
+    cpu, started = server_cpu_s(), time.perf_counter()
     with urllib.request.urlopen(url, timeout=600) as response:
         body = response.read()
-    return time.perf_counter() - started, body
+    return time.perf_counter() - started, body, server_cpu_s() - cpu
 
 
-def median_of(fn, repeat: int) -> float:
-    return statistics.median(fn() for _ in range(repeat))
+def median_of(fn, repeat: int):
+    """Medians of each element of what ``fn`` returns (a number, or a tuple of numbers)."""
+    runs = [fn() for _ in range(repeat)]
+    if isinstance(runs[0], tuple):
+        return tuple(statistics.median(r[i] for r in runs) for i in range(len(runs[0])))
+    return statistics.median(runs)
+
+
+def timed_request(url: str) -> tuple[float, float]:
+    wall, _, cpu = get(url)
+    return wall, cpu
 
 
 def start_dashboard(url: str) -> tuple[subprocess.Popen, str]:
@@ -86,28 +110,33 @@ def main(argv=None) -> None:
     from aectl.reports import open_database
 
     engine = open_database(url)
+    global SERVER_PID
     process, base = start_dashboard(url)
+    SERVER_PID = process.pid
     try:
         print(f"load average before: {', '.join(f'{x:.2f}' for x in os.getloadavg())} on {os.cpu_count()} cores")
-        print(f"| request (median of {args.repeat}) | seconds | answer |")
+        print("wall seconds, and in brackets CPU seconds (of the server for a request, of this process in-process)")
+        print(f"| request (median of {args.repeat}) | seconds (CPU) | answer |")
         print("|---|---:|---:|")
         status = median_of(lambda: _timed(read_status, engine, None), args.repeat)
-        print(f"| `aectl status`'s counting (read_status, in-process), the baseline | {status:.3f} | |")
+        print(f"| `aectl status`'s counting (read_status, in-process), the baseline | {_pair(status)} | |")
         for name in ("sweeps", "running"):
             size = len(get(base + f"api/{name}")[1])
-            took = median_of(lambda: get(base + f'api/{name}')[0], args.repeat)
-            print(f"| `/api/{name}` | {took:.3f} ({took / status:.1f}x the baseline) | {size / 1e3:,.0f} kB |", flush=True)
+            took = median_of(lambda: timed_request(base + f"api/{name}"), args.repeat)
+            print(f"| `/api/{name}` | {_pair(took)}, {took[1] / status[1]:.1f}x the baseline's CPU | "
+                  f"{size / 1e3:,.0f} kB |", flush=True)
         sweeps = [s["name"] for s in json.loads(get(base + "api/sweeps")[1])["sweeps"]]
         for page, compute in (("curves", results.curves), ("sensitivity", results.sensitivities)):
             for sweep in sweeps:
                 address = base + f"api/{page}?" + urllib.parse.urlencode({"sweep": sweep})
-                first, body = get(address)
+                first, body, first_cpu = get(address)
                 version = json.loads(body)["version"]
-                unchanged = median_of(lambda: get(address + "&" + urllib.parse.urlencode({"since": version}))[0],
+                unchanged = median_of(lambda: timed_request(address + "&" + urllib.parse.urlencode({"since": version})),
                                       args.repeat)
                 computed = median_of(lambda: _timed(compute, engine, sweep), max(1, args.repeat // 2))
                 print(f"| `/api/{page}?sweep={sweep}`: first / unchanged poll / recomputed in-process | "
-                      f"{first:.3f} / {unchanged:.3f} / {computed:.3f} | {len(body) / 1e3:,.0f} kB |", flush=True)
+                      f"{_pair((first, first_cpu))} / {_pair(unchanged)} / {_pair(computed)} | "
+                      f"{len(body) / 1e3:,.0f} kB |", flush=True)
         print(f"load average after: {', '.join(f'{x:.2f}' for x in os.getloadavg())}")
     finally:
         process.terminate()
@@ -117,10 +146,15 @@ def main(argv=None) -> None:
             shutil.rmtree(work, ignore_errors=True)
 
 
-def _timed(fn, *args) -> float:
-    started = time.perf_counter()
+def _timed(fn, *args) -> tuple[float, float]:
+    """(wall, CPU) seconds of one in-process call."""
+    cpu, started = time.process_time(), time.perf_counter()
     fn(*args)
-    return time.perf_counter() - started
+    return time.perf_counter() - started, time.process_time() - cpu
+
+
+def _pair(times: tuple[float, float]) -> str:
+    return f"{times[0]:.3f} ({times[1]:.3f})"
 
 
 if __name__ == "__main__":
