@@ -260,3 +260,16 @@ def test_postgres_gives_the_same_answers(built, pg_url, tmp_path):
         for x, y in zip(a["series"], b["series"]):
             assert x["label"] == y["label"] and x["steps"] == y["steps"]
             np.testing.assert_allclose(x["mean"], y["mean"], rtol=1e-12)
+
+
+def test_a_database_that_stops_answering_is_a_one_line_error(fresh, tmp_path):
+    """The file disappears under a running dashboard: a 503 with one line, and the page polls on."""
+    engine = open_database(fresh.url)
+    with TestClient(create_app(engine)) as client:
+        assert client.get("/api/sweeps").status_code == 200
+        engine.dispose()
+        for suffix in ("", "-wal", "-shm"):
+            Path(str(tmp_path / "dash.db") + suffix).unlink(missing_ok=True)
+        response = client.get("/api/sweeps")
+    assert response.status_code == 503
+    assert response.json()["error"].startswith("the database did not answer: ") and "\n" not in response.json()["error"]

@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from sqlalchemy.engine import Engine
+from sqlalchemy.exc import SQLAlchemyError
 from starlette.applications import Starlette
 from starlette.middleware import Middleware
 from starlette.middleware.gzip import GZipMiddleware
@@ -35,6 +36,7 @@ from starlette.routing import Route
 from aectl import queue
 from aectl.dashboard import progress, results
 from aectl.dashboard.cache import ResultCache
+from aectl.db import DatabaseError
 from aectl.reports.data import ReportError
 
 STATIC = Path(__file__).resolve().parent / "static"
@@ -130,6 +132,9 @@ def _json(compute: Callable[[], dict]) -> Response:
         body, status = {"error": str(error)}, 404
     except ReportError as error:   # e.g. no finished runs yet: the page says so and keeps polling
         body, status = {"notice": str(error)}, 200
+    except (SQLAlchemyError, DatabaseError) as error:   # e.g. the server restarting: say so, poll again
+        text = str(getattr(error, "orig", None) or error).strip()
+        body, status = {"error": f"the database did not answer: {text.splitlines()[0] if text else type(error).__name__}"}, 503
     return JSONResponse(body, status_code=status, headers={"Cache-Control": "no-store"})
 
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 import json
 from typing import Any
 
-from sqlalchemy import and_, inspect, literal_column, select
+from sqlalchemy import inspect, literal_column, select
 from sqlalchemy.engine import Engine
 
 from aectl import queue
@@ -92,7 +92,7 @@ def _labels(conn, jobs: set[tuple[str, int]]) -> dict[tuple[str, int], list[str]
     configs = sorted({config_id for config_id, _ in jobs})
     for chunk in queue.chunks(configs):
         query = (select(SweepMember.config_id, SweepMember.runs, SweepMember.label, Sweep.name)
-                 .join(Sweep, and_(Sweep.id == SweepMember.sweep_id))
+                 .join(Sweep, Sweep.id == SweepMember.sweep_id)
                  .where(SweepMember.config_id.in_(chunk)).order_by(Sweep.name, SweepMember.label))
         for config_id, runs, label, sweep in conn.execute(query):
             for seed in (s for c, s in jobs if c == config_id and s < runs):

@@ -32,10 +32,6 @@ def numbers(values: Iterable) -> list[float | None]:
     return [float(v) if v is not None and math.isfinite(v) else None for v in np.asarray(values, dtype=float).tolist()]
 
 
-def number(value) -> float | None:
-    return numbers([value])[0]
-
-
 def table_json(table: Table) -> dict[str, Any]:
     return {"title": table.title, "columns": table.columns, "rows": table.rows, "notes": table.notes,
             "text_columns": table.text_columns}
