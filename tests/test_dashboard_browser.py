@@ -254,7 +254,13 @@ def test_best_settings_page_matches_the_database(server, browser, built, shots):
 
 
 def test_figure_page_draws_the_study_figure(server, browser, shots):
-    browser.get(server + "figure?id=6.1")
+    from aectl.reports.catalogue import figures
+
+    browser.get(server + "figures")
+    wait_for(browser, lambda d: texts(d, ".figure-list a"), "the list of figures")
+    assert texts(browser, ".figure-list a") == [f"Figure {figure_id}" for figure_id in figures()]
+    browser.find_element(By.LINK_TEXT, "Figure 6.1").click()
+    wait_for(browser, lambda d: d.current_url == server + "figure?id=6.1", "the figure's page")
     wait_for(browser, lambda d: d.find_elements(By.CSS_SELECTOR, ".svg svg"), "the figure")
     assert "Wire-fitting (Bimodal)" in cell(browser, ".warnings")      # drawn partially: what it lacks is listed
     assert "Figure 6.1" in cell(browser, ".svg svg")
