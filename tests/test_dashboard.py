@@ -78,10 +78,24 @@ def test_sweeps_counts_throughput_and_failures(client):
     assert data["summary"][0].startswith("total (all sweeps, each job once): 24 jobs")
 
 
-def test_running_jobs_without_a_step_column(client, built):
-    data = client.get("/api/running").json()
+def with_step_column(url: str, wanted: bool) -> None:
+    """Give the database's jobs table the step column of schema version 2, or take it away: the
+    dashboard must read databases of either version, whichever this aectl creates."""
+    from aectl.dashboard.progress import has_step_column
+
+    engine = make_engine(url)
+    if has_step_column(engine) != wanted:
+        with engine.begin() as conn:
+            conn.execute(text("ALTER TABLE jobs ADD COLUMN step INTEGER" if wanted else "ALTER TABLE jobs DROP COLUMN step"))
+    engine.dispose()
+
+
+def test_running_jobs_without_a_step_column(fresh):
+    with_step_column(fresh.url, False)
+    with client_of(fresh.url) as client:
+        data = client.get("/api/running").json()
     assert data["step_known"] is False
-    assert sorted(job["id"] for job in data["jobs"]) == sorted(job.id for job in built.running)
+    assert sorted(job["id"] for job in data["jobs"]) == sorted(job.id for job in fresh.running)
     for job in data["jobs"]:
         assert job["worker"] == built_db.WORKER and job["host"] == "testhost"
         assert job["step"] is None and job["total_steps"] == built_db.TRAIN_STEPS
@@ -91,9 +105,9 @@ def test_running_jobs_without_a_step_column(client, built):
 
 def test_running_jobs_show_the_step_where_the_database_records_it(fresh):
     """A database with the jobs.step column (schema version 2) shows each running job's last step."""
+    with_step_column(fresh.url, True)
     engine = make_engine(fresh.url)
     with engine.begin() as conn:
-        conn.execute(text("ALTER TABLE jobs ADD COLUMN step INTEGER"))
         conn.execute(text("UPDATE jobs SET step = 25 WHERE id = :id"), {"id": built_db.running_job(fresh, "ae").id})
     engine.dispose()
     with client_of(fresh.url) as client:
@@ -248,14 +262,14 @@ def test_cli_user_errors_are_one_line(built, tmp_path):
 
 @pytest.mark.postgres
 def test_postgres_gives_the_same_answers(built, pg_url, tmp_path):
-    """The same rows on PostgreSQL: the same counts, running jobs (no step column) and curves."""
+    """The same rows on PostgreSQL: the same counts, running jobs and curves."""
     other = built_db.build(pg_url, tmp_path)
     with client_of(built.url) as lite, client_of(other.url) as pg:
         a, b = lite.get("/api/sweeps").json(), pg.get("/api/sweeps").json()
         assert [s["totals"] for s in a["sweeps"]] == [s["totals"] for s in b["sweeps"]]
         assert [s["groups"] for s in a["sweeps"]] == [s["groups"] for s in b["sweeps"]]
         running = pg.get("/api/running").json()
-        assert running["step_known"] is False and len(running["jobs"]) == 2
+        assert len(running["jobs"]) == 2 and {job["step"] for job in running["jobs"]} == {None}
         a, b = (c.get("/api/curves", params={"sweep": SWEEP}).json() for c in (lite, pg))
         for x, y in zip(a["series"], b["series"]):
             assert x["label"] == y["label"] and x["steps"] == y["steps"]

@@ -187,7 +187,7 @@ def test_running_page_lists_the_running_jobs(server, browser, built, shots):
     assert sorted(int(row["id"]) for row in rows) == running_ids(built.url)
     for row in rows:
         assert (row["host"], row["worker"]) == ("testhost", built_db.WORKER)
-        assert row["step"] == f"— / {built_db.TRAIN_STEPS}"
+        assert row["step"] == f"— / {built_db.TRAIN_STEPS}"      # no step recorded (no heartbeat here)
         assert re.fullmatch(r"\d+m\d\ds|\d+s", row["lease"]) and re.fullmatch(r"\d+m\d\ds|\d+s", row["elapsed"])
     shots(browser, "running")
 
