@@ -57,3 +57,46 @@ def display_url(url: str) -> str:
         return make_url(url).render_as_string(hide_password=True)
     except Exception:
         return url
+
+
+class Ticker:
+    """``done/total`` of long work on stderr, called as ``ticker(done, total)``: on a terminal one
+    line redrawn in place (at most ten times a second), elsewhere a line at most every ``every_s``
+    seconds, so that a log stays short. Work that ends within ``quiet_s`` shows nothing at all."""
+
+    def __init__(self, what: str, out=None, every_s: float = 10.0, quiet_s: float = 1.0):
+        import time
+
+        self.clock = time.monotonic
+        self.what, self.done, self.total = what, 0, 0
+        self.out = out or sys.stderr
+        self.live = self.out.isatty()
+        self.every_s = 0.1 if self.live else every_s
+        self.started = self.clock()
+        self.shown_at = self.started + quiet_s - self.every_s   # the first line comes after quiet_s
+        self.shown = False
+
+    def __call__(self, done: int, total: int) -> None:
+        self.done, self.total = done, total
+        now = self.clock()
+        if now - self.shown_at >= self.every_s:
+            self.shown_at = now
+            self._show()
+
+    def _show(self) -> None:
+        text = f"{self.what}: {self.done:,}/{self.total:,} ({self.clock() - self.started:.0f} s)"
+        print(f"\r{text}" if self.live else text, end="" if self.live else "\n", file=self.out, flush=True)
+        self.shown = True
+
+    def close(self) -> None:
+        """The final count, once, if anything was shown; on a terminal the line then ends."""
+        if self.shown:
+            self._show()
+            if self.live:
+                print(file=self.out, flush=True)
+
+    def __enter__(self) -> "Ticker":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

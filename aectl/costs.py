@@ -2,6 +2,7 @@
 
     estimate(plan)       core-seconds of every job of a plan, by (label, agent, env) and in all
     CostCache            measured costs, kept in a JSON file so that a machine measures each kind once
+                         (again when it was measured while other work kept the machine busy)
 
 A run's cost is modelled as ``train_steps x step + evaluations x evaluation``: ``step`` is one
 training step with its update (the agent acting, the environment stepping, one minibatch update),
@@ -38,10 +39,28 @@ TIMED_SECONDS = 0.1          # timing stops after this long ...
 TIMED_STEPS = (5, 200)       # ... but never before the first number, nor after the second
 
 
+# A probe timed while other work kept more than this share of the cores busy (1-minute load
+# average per core) ran slower than the workers will: it is timed again once the machine is quieter.
+BUSY_LOAD_PER_CORE = 0.5
+
+
+def load_per_core() -> float | None:
+    """The 1-minute load average per core, None where the system does not say."""
+    try:
+        return os.getloadavg()[0] / (os.cpu_count() or 1)
+    except (AttributeError, OSError):
+        return None
+
+
 @dataclasses.dataclass(frozen=True)
 class RunCost:
     step_s: float            # one training step with its update
     evaluation_s: float      # one evaluation (all its episodes)
+    load: float | None = None  # load_per_core() when it was timed (None: not recorded)
+
+    @property
+    def timed_busy(self) -> bool:
+        return self.load is not None and self.load > BUSY_LOAD_PER_CORE
 
     def training_seconds(self, protocol: dict) -> float:
         return protocol["train_steps"] * self.step_s
@@ -78,6 +97,7 @@ def measure(config: RunConfig) -> RunCost:
         **config.protocol, "train_steps": batch + WARM_UP_UPDATES + TIMED_STEPS[1] + 1, "eval_every": 10**9})
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
+    load = load_per_core()  # before the probe adds its own
     run = Run(probe, seed=0)
     try:
         run.begin(evaluate=False)
@@ -98,7 +118,7 @@ def measure(config: RunConfig) -> RunCost:
     finally:
         run.close()
         torch.set_num_threads(threads)
-    return RunCost(step_s, evaluation_s)
+    return RunCost(step_s, evaluation_s, load)
 
 
 def _evaluation_seconds(run) -> float:
@@ -163,14 +183,37 @@ class CostCache:
         self.changed = False
 
     def get(self, config: RunConfig) -> RunCost:
+        """The cost of ``config``'s kind, timed now if it is not cached, or was timed on a busy
+        machine and this one is quiet now (timing it on a busy machine again would not help)."""
         kind = cost_kind(config)
-        if kind not in self.costs:
+        if self._needs_timing(kind):
             self.costs[kind] = measure(config)
             self.changed = True
         return self.costs[kind]
 
+    def _needs_timing(self, kind: str) -> bool:
+        if kind not in self.costs:
+            return True
+        if not self.costs[kind].timed_busy:
+            return False
+        # Quiet now, and by a margin: a load hovering around the threshold does not re-time every time.
+        load = load_per_core()
+        return load is not None and load <= min(BUSY_LOAD_PER_CORE, self.costs[kind].load / 2)
+
+    def untimed(self, configs) -> list[RunConfig]:
+        """One configuration of each kind among ``configs`` that ``get`` would time."""
+        kinds: dict[str, RunConfig] = {}
+        for config in configs:
+            kinds.setdefault(cost_kind(config), config)
+        return [config for kind, config in kinds.items() if self._needs_timing(kind)]
+
     def missing(self, configs) -> int:
-        return len({cost_kind(c) for c in configs} - set(self.costs))
+        return len(self.untimed(configs))
+
+    @property
+    def busy(self) -> int:
+        """How many cached kinds were timed on a busy machine."""
+        return sum(cost.timed_busy for cost in self.costs.values())
 
     def save(self) -> None:
         """Write the measurements back (best effort: an unwritable cache only means measuring again)."""

@@ -9,7 +9,7 @@ Tables:
     sweeps         a named study (from a preset or a sweep file), with what it was made from
     configs        one fully specified run configuration; id = hash of its canonical JSON
     sweep_members  which configs a sweep holds, under which variant label, with how many seeds
-    jobs           (config, seed), unique; the queue's state lives here
+    jobs           (config, seed), unique; the queue's state lives here, and a running job's step
     results        one row per finished job: the summary reports read, episodes packed as arrays
     evaluations    the evaluation curve, one row per evaluation point
 """
@@ -28,7 +28,7 @@ from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
 from sqlalchemy.sql.expression import FunctionElement
 from sqlalchemy.types import Float as FloatType
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # what each version changed: aectl/migrations.py
 DEFAULT_URL = "sqlite:///aectl.db"
 JOB_STATES = ("pending", "running", "done", "failed")
 
@@ -86,6 +86,7 @@ class Job(Base):
     started_at: Mapped[float | None] = mapped_column(Float, nullable=True)
     finished_at: Mapped[float | None] = mapped_column(Float, nullable=True)
     error: Mapped[str | None] = mapped_column(Text, nullable=True)
+    step: Mapped[int | None] = mapped_column(Integer, nullable=True)   # last step a heartbeat reported
 
 
 class Result(Base):
@@ -226,6 +227,9 @@ def check_schema(engine: Engine) -> None:
     if int(version) > SCHEMA_VERSION:
         raise DatabaseError(f"the database was created by a newer aectl (schema {version}, this "
                             f"aectl understands up to {SCHEMA_VERSION}); upgrade aectl")
+    if int(version) < SCHEMA_VERSION:
+        raise DatabaseError(f"the database is at schema {version}, this aectl needs {SCHEMA_VERSION}; "
+                            "run `aectl db upgrade` (once, before any worker starts)")
 
 
 def _first_line(error: Exception) -> str:

@@ -9,7 +9,7 @@ A job moves  pending -> running -> done | failed,  and back to pending when its 
                processes can never pick the same row); PostgreSQL locks the chosen row with
                FOR UPDATE SKIP LOCKED, so concurrent claimers skip each other's rows instead of waiting.
                claim_variants then takes the pending jobs that one training can serve with it.
-    heartbeat  renews the lease; False when the job is no longer ours
+    heartbeat  renews the lease and records the run's step; False when the job is no longer ours
     finish     fenced: accepted only while the job is running under the same worker AND attempt that
                claimed it; the result, its evaluation curve and state='done' go in one transaction
     reclaim    expired leases go back to pending, or to failed once max_attempts are used up
@@ -54,11 +54,12 @@ class ClaimedJob:
     spec: str  # the config's canonical JSON
 
 
-def open_queue(url: str | None = None, *, read_only: bool = False) -> Engine:
+def open_queue(url: str | None = None, *, read_only: bool = False, check: bool = True) -> Engine:
     """An engine on an existing aectl database; never creates a file or a table.
 
     Workers start many at once: they only check the schema, so none of them races to create it.
-    Commands that only read (status, reports) pass ``read_only``.
+    Commands that only read (status, reports) pass ``read_only``; `aectl db upgrade`, which reads
+    the version itself, passes ``check=False``.
     """
     url = resolve_url(url)
     if url.startswith("sqlite"):
@@ -67,7 +68,8 @@ def open_queue(url: str | None = None, *, read_only: bool = False) -> Engine:
             raise DatabaseError(f"no aectl database at {path}; create one with `aectl sweep create` "
                                 "or point --db / AECTL_DB at yours")
     engine = make_engine(url, read_only=read_only)
-    check_schema(engine)
+    if check:
+        check_schema(engine)
     return engine
 
 
@@ -91,7 +93,8 @@ def in_sweep(job_table, sweep: str):
 def _claimed_by(worker_id: str, lease_s: float) -> dict:
     """The column values of a claim: running under ``worker_id``, one more attempt, a fresh lease."""
     return {"state": "running", "worker": worker_id, "attempts": jobs.c.attempts + 1,
-            "lease_expires": db_now() + float(lease_s), "started_at": db_now(), "finished_at": None}
+            "lease_expires": db_now() + float(lease_s), "started_at": db_now(), "finished_at": None,
+            "step": None}
 
 
 def claim(engine: Engine, worker_id: str, lease_s: float = DEFAULT_LEASE_S,
@@ -180,11 +183,15 @@ def _held(job: ClaimedJob):
                 jobs.c.attempts == job.attempts)
 
 
-def heartbeat(engine: Engine, job: ClaimedJob, lease_s: float = DEFAULT_LEASE_S) -> bool:
-    """Renew the lease; False if the job is no longer held by this claim (reclaimed, or finished)."""
+def heartbeat(engine: Engine, job: ClaimedJob, lease_s: float = DEFAULT_LEASE_S,
+              step: int | None = None) -> bool:
+    """Renew the lease and record the run's training ``step`` (when given); False if the job is
+    no longer held by this claim (reclaimed, or finished)."""
+    values: dict[str, Any] = {"lease_expires": db_now() + float(lease_s)}
+    if step is not None:
+        values["step"] = int(step)
     with write_transaction(engine) as conn:
-        renewed = conn.execute(update(jobs).where(_held(job))
-                               .values(lease_expires=db_now() + float(lease_s))).rowcount
+        renewed = conn.execute(update(jobs).where(_held(job)).values(**values)).rowcount
     return renewed == 1
 
 
@@ -343,47 +350,6 @@ def _connection(engine_or_conn) -> Iterator[Connection]:
     else:
         with engine_or_conn.connect() as conn:
             yield conn
-
-
-THROUGHPUT_WINDOWS_S = (600.0, 3600.0)
-
-
-def throughput(engine: Engine, sweep: str | None = None) -> dict:
-    """Jobs finished (done or failed) in the last 10 minutes and the last hour, and the rate.
-
-    ``rate_per_h`` comes from the 10-minute window when any job finished in it, else from the hour.
-    A window counts only from when work began in it (the earliest start among the jobs it holds),
-    so a sweep started two minutes ago is not credited with eight idle minutes.
-    ``None`` when nothing finished in the last hour.
-    """
-    short, long = THROUGHPUT_WINDOWS_S
-    finished = and_(jobs.c.state.in_(("done", "failed")), jobs.c.finished_at.is_not(None))
-    if sweep is not None:
-        finished = and_(finished, in_sweep(jobs, sweep))
-    with engine.connect() as conn:
-        now = conn.execute(select(db_now())).scalar_one()
-        windows = {}
-        for window in (short, long):
-            count, first_start = conn.execute(
-                select(func.count(), func.min(func.coalesce(jobs.c.started_at, jobs.c.finished_at)))
-                .where(finished, jobs.c.finished_at >= now - window)).one()
-            windows[window] = (count, first_start)
-    rate = None
-    for window in (short, long):
-        count, first_start = windows[window]
-        if count:
-            span = max(now - max(now - window, first_start), 1.0)
-            rate = count / span * 3600.0
-            break
-    return {"finished_10min": windows[short][0], "finished_1h": windows[long][0], "rate_per_h": rate}
-
-
-def eta_seconds(counts: dict[str, int], rate_per_h: float | None) -> float | None:
-    """Seconds until the pending and running jobs are finished at ``rate_per_h``; None if unknown."""
-    remaining = counts["pending"] + counts["running"]
-    if remaining == 0:
-        return 0.0
-    return remaining / rate_per_h * 3600.0 if rate_per_h else None
 
 
 def group_counts(engine: Engine, sweep: str | None = None) -> list[dict]:

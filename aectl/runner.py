@@ -381,8 +381,6 @@ class Run:
             member.result.eval_steps.append(step)
             member.result.eval_means.append(mean)
             member.result.eval_stds.append(std)
-        if self.on_progress:
-            self.on_progress(step, self.protocol["train_steps"])
 
     def begin(self, evaluate: bool = True) -> None:
         """The step-0 evaluation and the first reset (``evaluate=False``: the reset only, for probes
@@ -425,6 +423,8 @@ class Run:
             self.obs = next_obs
         if t % proto["eval_every"] == 0:
             self.record_evaluation(t)
+        if self.on_progress:  # reads nothing of the run's state, so results stay as they are
+            self.on_progress(t, proto["train_steps"])
 
     def train(self, should_stop: Callable[[], bool] | None = None,
               checkpoint: Checkpoint | None = None) -> RunResult:
@@ -534,7 +534,8 @@ class Run:
 def run(config: RunConfig, seed: int, *, should_stop: Callable[[], bool] | None = None,
         on_progress: Callable[[int, int], None] | None = None,
         checkpoint: Checkpoint | None = None) -> RunResult:
-    """Train and evaluate one agent; ``should_stop`` is polled every step, ``on_progress(t, T)`` at evaluations.
+    """Train and evaluate one agent; ``should_stop`` is polled before every step, ``on_progress(t, T)``
+    called after every step (t of T training steps taken).
 
     With ``checkpoint`` the run resumes from ``checkpoint.load()`` when that holds a state of this
     (config, seed), saves whenever ``checkpoint.due()`` and when ``should_stop`` stops it. A

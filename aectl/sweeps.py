@@ -24,7 +24,7 @@ import re
 import tomllib
 from collections import defaultdict
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 from sqlalchemy import func, insert, select, update
 from sqlalchemy.engine import Engine
@@ -311,12 +311,14 @@ def coarsen(table: dict[str, Any], stride: int | None) -> dict[str, Any]:
 
 
 def plan_sweep(spec: SweepSpec, *, runs: int | None = None, train_steps: int | None = None,
-               grid_stride: int | None = None, name: str | None = None) -> SweepPlan:
+               grid_stride: int | None = None, name: str | None = None,
+               progress: Callable[[int, int], None] | None = None) -> SweepPlan:
     """Build and validate every RunConfig of the sweep; nothing is written anywhere.
 
     ``runs`` replaces every experiment's number of runs; ``train_steps`` replaces every experiment's
     training length (which makes new configurations: the protocol is part of a config's identity);
-    ``grid_stride`` keeps every k-th value of each swept list (see ``coarsen``).
+    ``grid_stride`` keeps every k-th value of each swept list (see ``coarsen``). ``progress(done,
+    total)`` is called after each configuration is built (a large sweep takes a while).
     """
     runs = _positive_int(runs, "--runs")
     train_steps = _positive_int(train_steps, "--train-steps")
@@ -324,6 +326,9 @@ def plan_sweep(spec: SweepSpec, *, runs: int | None = None, train_steps: int | N
     if name is not None and not NAME_PATTERN.match(name):
         raise SweepError(f"--name: must be letters, digits and . _ + -, got {name!r}")
     members: dict[tuple[str, str], Member] = {}
+    total = sum(len(expand_grid(coarsen(experiment.env_kwargs, grid_stride)))
+                * len(expand_grid(coarsen(experiment.params, grid_stride))) for experiment in spec.experiments)
+    built = 0
     for experiment in spec.experiments:
         protocol = dict(experiment.protocol)
         if train_steps is not None:
@@ -338,6 +343,9 @@ def plan_sweep(spec: SweepSpec, *, runs: int | None = None, train_steps: int | N
                     part = ".env_kwargs" if isinstance(error, UnknownEnvironment) and env_kwargs else ""
                     raise SweepError(f"{experiment.where}{part}: {error} (at "
                                      f"{_describe(params, env_kwargs)})") from None
+                built += 1
+                if progress is not None:
+                    progress(built, total)
                 member = Member(experiment.label, config, config.config_id, seeds)
                 # The same config twice under one label (1 and 1.0, say) is one member with the most runs.
                 key = (member.label, member.config_id)

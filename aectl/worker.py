@@ -41,8 +41,12 @@ from sqlalchemy.exc import SQLAlchemyError
 from aectl import queue
 from aectl.checkpoint import DEFAULT_INTERVAL_S, CheckpointStore
 from aectl.db import DatabaseError
+from aectl.progress import Progress, ProgressReader, eta_text, running_summary
 
 SLURM_VARIABLES = ("SLURM_JOB_ID", "SLURM_ARRAY_JOB_ID", "SLURM_ARRAY_TASK_ID")
+# A running job's step in the database (what `aectl status` shows) is at most this old; with the
+# default 300 s lease, a beat every third of the lease alone would leave it 100 s behind.
+HEARTBEAT_MAX_S = 15.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -175,21 +179,28 @@ class JobSlots:
 
 # -- running one job -----------------------------------------------------------------------------
 class Heartbeat(threading.Thread):
-    """Renews the leases of the jobs one run serves every third of their length; sets ``lost``
-    when the first of them (the one the run trains as) is no longer ours."""
+    """Renews the leases of the jobs one run serves, and records the step the run reported
+    (``report``), every third of the lease and at least every HEARTBEAT_MAX_S; sets ``lost`` when
+    the first of the jobs (the one the run trains as) is no longer ours."""
 
     def __init__(self, engine, jobs: list[queue.ClaimedJob], lease_s: float):
         super().__init__(daemon=True, name=f"heartbeat-{jobs[0].id}")
         self.engine, self.jobs, self.lease_s = engine, jobs, lease_s
         self.lost = threading.Event()
         self.done = threading.Event()
+        self.step: int | None = None   # the run's last step; one int written by the run's thread
+
+    def report(self, step: int, _total: int) -> None:
+        """The runner's on_progress: called after every training step, so it only stores a number."""
+        self.step = step
 
     def run(self) -> None:
-        while not self.done.wait(max(self.lease_s / 3.0, 0.05)):
+        while not self.done.wait(max(min(self.lease_s / 3.0, HEARTBEAT_MAX_S), 0.05)):
+            step = self.step
             for job in self.jobs:
                 try:
                     # A variant that is no longer ours is fenced out when its result is written.
-                    if not queue.heartbeat(self.engine, job, self.lease_s) and job is self.jobs[0]:
+                    if not queue.heartbeat(self.engine, job, self.lease_s, step) and job is self.jobs[0]:
                         self.lost.set()
                         return
                 except Exception as error:  # a database hiccup: try again at the next beat
@@ -269,7 +280,7 @@ def run_job(engine, jobs: list[queue.ClaimedJob], worker_id: str, options: Worke
                                                 may_save=lambda: not heartbeat.lost.is_set()), log, where)
     try:
         configs = [config_of(job) for job in jobs]
-        results = run_together(configs, first.seed, checkpoint=checkpoint,
+        results = run_together(configs, first.seed, checkpoint=checkpoint, on_progress=heartbeat.report,
                                should_stop=lambda: should_stop() or heartbeat.lost.is_set())
     except RunInterrupted as stopped:
         heartbeat.stop()
@@ -418,8 +429,7 @@ def run_workers(options: WorkerOptions, procs: int = 1, *, progress: bool | None
         raise DatabaseError(f"no sweep named {options.sweep!r} in this database")
     progress = out.isatty() if progress is None else progress
     started = time.monotonic()
-    before = queue.state_counts(engine, options.sweep)
-    monitor = Monitor(engine, options.sweep, before, out, rich=progress)
+    monitor = Monitor(engine, options.sweep, out, rich=progress, procs=procs)
     exit_code = 0
     tally = Tally()
     if procs <= 1:
@@ -460,6 +470,7 @@ def _run_processes(options: WorkerOptions, procs: int, monitor: "Monitor", tally
     restore_signals = stop.install(on_second=kill_children)
     for child in children:
         child.start()
+    monitor.pids = [child.pid for child in children]
     monitor.start()
     try:
         while running := [child.sentinel for child in children if child.is_alive()]:
@@ -482,33 +493,31 @@ def _run_processes(options: WorkerOptions, procs: int, monitor: "Monitor", tally
 
 # -- progress ------------------------------------------------------------------------------------
 class Monitor(threading.Thread):
-    """Reads the queue's counts from the database and shows jobs done / running / failed and an ETA.
+    """Shows jobs done / running / failed, the steps of this worker's running jobs and the ETA
+    (aectl/progress.py), read from the database.
 
     On a terminal: a rich progress bar. Otherwise: a plain line every ``plain_every`` seconds.
+    ``pids``: this worker's processes, whose running jobs the line shows.
     """
 
-    def __init__(self, engine, sweep: str | None, before: dict, out, rich: bool,
+    def __init__(self, engine, sweep: str | None, out, rich: bool, procs: int = 1,
                  every: float = 1.0, plain_every: float = 60.0):
         super().__init__(daemon=True, name="progress")
-        self.engine, self.sweep, self.before, self.out = engine, sweep, before, out
-        self.rich, self.every, self.plain_every = rich, every, plain_every
+        self.engine, self.out, self.rich, self.procs = engine, out, rich, procs
+        self.every, self.plain_every = every, plain_every
+        self.reader = ProgressReader(engine, sweep)
+        self.pids: list[int] = [os.getpid()]
         self.finished = threading.Event()
-        self.started_at = time.monotonic()
 
-    def line(self, counts: dict) -> str:
-        total = sum(counts.values())
-        return (f"progress: {counts['done']}/{total} done, {counts['running']} running, "
-                f"{counts['failed']} failed, {counts['pending']} pending, ETA {self.eta(counts)}")
+    def read(self) -> Progress:
+        host = socket.gethostname()
+        return self.reader.read(self.procs, [f"{host}:{pid}:" for pid in self.pids])
 
-    def eta(self, counts: dict) -> str:
-        finished = counts["done"] + counts["failed"] - self.before["done"] - self.before["failed"]
-        remaining = counts["pending"] + counts["running"]
-        elapsed = time.monotonic() - self.started_at
-        if remaining == 0:
-            return "0s"
-        if finished <= 0 or elapsed <= 0:
-            return "unknown"
-        return format_duration(remaining * elapsed / finished)
+    def line(self, now: Progress) -> str:
+        counts = now.counts
+        steps = f" ({running_summary(now.running)})" if now.running else ""
+        return (f"progress: {counts['done']}/{sum(counts.values())} done, {counts['running']} running{steps}, "
+                f"{counts['failed']} failed, {counts['pending']} pending, ETA {eta_text(now)}")
 
     def run(self) -> None:
         try:
@@ -516,7 +525,7 @@ class Monitor(threading.Thread):
                 self._run_rich()
             else:
                 while not self.finished.wait(self.plain_every):
-                    print(self.line(queue.state_counts(self.engine, self.sweep)), file=self.out, flush=True)
+                    print(self.line(self.read()), file=self.out, flush=True)
         except Exception as error:  # progress must never take a worker down
             print(f"aectl worker: progress display stopped: {error}", file=sys.stderr)
 
@@ -526,27 +535,22 @@ class Monitor(threading.Thread):
 
         columns = [TextColumn("[bold]jobs"), BarColumn(), MofNCompleteColumn(),
                    TextColumn("running {task.fields[running]}  failed {task.fields[failed]}  "
-                              "ETA {task.fields[eta]}"), TimeElapsedColumn()]
+                              "ETA {task.fields[eta]}"), TimeElapsedColumn(), TextColumn("{task.fields[steps]}")]
         with Progress(*columns, console=Console(file=self.out), transient=False) as bar:
-            task = bar.add_task("jobs", total=None, running=0, failed=0, eta="unknown")
-            while True:
-                counts = queue.state_counts(self.engine, self.sweep)
-                bar.update(task, total=sum(counts.values()), completed=counts["done"] + counts["failed"],
-                           running=counts["running"], failed=counts["failed"], eta=self.eta(counts))
-                if self.finished.wait(self.every):
-                    counts = queue.state_counts(self.engine, self.sweep)
-                    bar.update(task, total=sum(counts.values()), completed=counts["done"] + counts["failed"],
-                               running=counts["running"], failed=counts["failed"], eta=self.eta(counts))
-                    return
+            task = bar.add_task("jobs", total=None, running=0, failed=0, eta="unknown", steps="")
+
+            def show() -> None:
+                now = self.read()
+                bar.update(task, total=sum(now.counts.values()),
+                           completed=now.counts["done"] + now.counts["failed"], running=now.counts["running"],
+                           failed=now.counts["failed"], eta=eta_text(now), steps=running_summary(now.running))
+
+            show()
+            while not self.finished.wait(self.every):
+                show()
+            show()
 
     def stop(self) -> None:
         self.finished.set()
         if self.is_alive():
             self.join(timeout=5)
-
-
-def format_duration(seconds: float) -> str:
-    seconds = int(round(seconds))
-    hours, rest = divmod(seconds, 3600)
-    minutes, seconds = divmod(rest, 60)
-    return f"{hours}h{minutes:02d}m" if hours else f"{minutes}m{seconds:02d}s" if minutes else f"{seconds}s"

@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 from sqlalchemy import create_engine, func, select
 
-from aectl.db import Config, Evaluation, Job, Result, Sweep, SweepMember, db_now
+from aectl.db import SCHEMA_VERSION, Config, Evaluation, Job, Result, Sweep, SweepMember, db_now
 
 AECTL = shutil.which("aectl") or str(Path(sys.executable).with_name("aectl"))
 
@@ -262,11 +262,11 @@ def test_db_init_and_upgrade_and_a_newer_schema_is_refused(tmp_path):
     assert "nothing to upgrade" not in _one_line_error(aectl("db", "upgrade", db=url))  # no database yet
     assert not (tmp_path / "schema.db").exists()
     init = aectl("db", "init", db=url)
-    assert init.returncode == 0 and "schema 1" in init.stdout
-    assert aectl("db", "upgrade", db=url).returncode == 0
+    assert init.returncode == 0 and f"schema {SCHEMA_VERSION}" in init.stdout
+    assert "nothing to upgrade" in aectl("db", "upgrade", db=url).stdout
     engine = create_engine(url)
     with engine.begin() as conn:
-        conn.exec_driver_sql("UPDATE schema_info SET value = '2' WHERE key = 'schema_version'")
+        conn.exec_driver_sql(f"UPDATE schema_info SET value = '{SCHEMA_VERSION + 1}' WHERE key = 'schema_version'")
     engine.dispose()
     before = dump(url)
     assert "newer aectl" in _one_line_error(aectl("db", "upgrade", db=url))

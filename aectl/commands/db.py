@@ -5,6 +5,7 @@ from __future__ import annotations
 import typer
 
 from aectl.commands.common import DbOption, user_errors
+from aectl.db import resolve_url
 
 db_app = typer.Typer(help="Create or upgrade the database schema.\n\n"
                           "Example: aectl db init --db postgresql+psycopg://user@host/aectl",
@@ -29,18 +30,28 @@ def init(db: DbOption = None) -> None:
 
 @db_app.command("upgrade")
 def upgrade(db: DbOption = None) -> None:
-    """Bring an existing database to this aectl's schema; refuses one made by a newer aectl.
+    """Bring a database made by an older aectl to this aectl's schema, in place and in one
+    transaction; running it again changes nothing, and a database made by a newer aectl is refused.
+
+    Stop the workers first; start them again (with this aectl) once it has run.
 
     Example: aectl db upgrade --db sqlite:///study.db
     """
     from aectl.console import display_url
-    from aectl.db import SCHEMA_VERSION, resolve_url
+    from aectl.migrations import upgrade as upgrade_schema
     from aectl.queue import open_queue
 
     with user_errors():
-        open_queue(db)  # raises for a missing database or a newer schema
-    # Schema 1 is the first: there is nothing to migrate from yet.
-    print(f"database at {display_url(resolve_url(db))} is at schema {SCHEMA_VERSION}; nothing to upgrade")
+        engine = open_queue(db, check=False)  # a missing SQLite file is an error, not a new database
+        done = upgrade_schema(engine)
+        engine.dispose()
+    where = display_url(resolve_url(db))
+    if not done.changed:
+        print(f"database at {where} is at schema {done.to_version}; nothing to upgrade")
+        return
+    added = [f"table {name}" for name in done.tables] + [f"column {name}" for name in done.columns]
+    print(f"database at {where} upgraded from schema {done.from_version} to {done.to_version}"
+          + (f": added {', '.join(added)}" if added else ""))
 
 
 def register(app: typer.Typer) -> None:

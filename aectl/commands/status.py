@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import datetime
 import json
 import signal
@@ -53,20 +54,23 @@ def status(
     print_status(snapshot, sweep)
 
 
-def read_status(engine, sweep: str | None) -> dict:
-    from aectl import queue
+def read_status(engine, sweep: str | None, reader=None) -> dict:
+    """Everything status shows, as plain data (``--json`` prints it as it is)."""
+    from aectl import progress, queue
 
-    totals = queue.state_counts(engine, sweep)
-    speed = queue.throughput(engine, sweep)
-    return {"groups": queue.group_counts(engine, sweep), "totals": totals,
-            "throughput": {**speed, "eta_s": queue.eta_seconds(totals, speed["rate_per_h"])}}
+    reader = reader or progress.ProgressReader(engine, sweep)
+    now = reader.read()
+    return {"groups": queue.group_counts(engine, sweep), "totals": now.counts,
+            "running": [{**dataclasses.asdict(job), "host": job.host} for job in now.running],
+            "throughput": progress.throughput(engine, sweep),
+            "eta": {"eta_s": now.eta_s, "workers": now.workers, "pace": now.pace, "uncosted": now.uncosted}}
 
 
 def summary_lines(snapshot: dict, sweep: str | None) -> list[str]:
-    """The lines under the table: totals, throughput, ETA."""
-    from aectl.worker import format_duration
+    """The lines under the tables: totals, throughput, ETA."""
+    from aectl.progress import format_duration
 
-    totals, speed = snapshot["totals"], snapshot["throughput"]
+    totals, speed, eta = snapshot["totals"], snapshot["throughput"], snapshot["eta"]
     scope = f"sweep {sweep}" if sweep else "all sweeps"
     lines = [f"total ({scope}, each job once): {sum(totals.values())} jobs, {totals['pending']} pending, "
              f"{totals['running']} running, {totals['done']} done, {totals['failed']} failed"]
@@ -75,18 +79,35 @@ def summary_lines(snapshot: dict, sweep: str | None) -> list[str]:
                  f"{speed['finished_1h']} in the last hour"
                  + (f" ({rate:,.0f} jobs/h)" if rate and rate >= 10 else f" ({rate:.2g} jobs/h)" if rate else ""))
     remaining = totals["pending"] + totals["running"]
+    left_out = (f"; {_jobs(eta['uncosted'])} of kinds not timed on this machine left out "
+                "(`aectl sweep create NAME --dry-run` times them)" if eta["uncosted"] else "")
     if remaining == 0:
         lines.append("ETA: nothing left to run")
-    elif speed["eta_s"] is None:
-        lines.append(f"ETA: unknown for {_jobs(remaining)} pending or running (none finished in the last hour)")
+    elif eta["eta_s"] is None:
+        lines.append(f"ETA: unknown for {_jobs(remaining)} pending or running (no cost known for them{left_out})")
     else:
-        lines.append(f"ETA: {format_duration(speed['eta_s'])} for {_jobs(remaining)} pending or running "
-                     "at that rate")
+        workers = eta["workers"]
+        pace = f", the cost model x{eta['pace']:.2g} as recent jobs ran" if eta["pace"] else ""
+        lines.append(f"ETA: {format_duration(eta['eta_s'])} for {_jobs(remaining)} pending or running "
+                     f"with {workers} worker{'' if workers == 1 else 's'} (each job weighed by its cost{pace}"
+                     f"{left_out})")
     return lines
 
 
 def _jobs(n: int) -> str:
     return f"{n} job{'' if n == 1 else 's'}"
+
+
+RUNNING_HEADERS = ["job", "agent", "env", "seed", "worker", "host", "step", "elapsed", "job ETA"]
+
+
+def _running_rows(snapshot: dict) -> list[list]:
+    from aectl.progress import format_duration
+
+    return [[job["id"], job["agent"], job["env"], job["seed"], job["worker"], job["host"],
+             f"{job['step'] if job['step'] is not None else '-'}/{job['total']}",
+             format_duration(job["elapsed_s"]), format_duration(job["eta_s"]) if job["eta_s"] is not None else "-"]
+            for job in snapshot["running"]]
 
 
 def print_status(snapshot: dict, sweep: str | None, out=None) -> None:
@@ -97,6 +118,10 @@ def print_status(snapshot: dict, sweep: str | None, out=None) -> None:
         print("no sweeps yet; create one with `aectl sweep create PRESET_OR_FILE`", file=out)
         return
     print_table(["sweep", "label", "agent", "env", "jobs", *COLUMNS], _rows(snapshot), out=out)
+    if snapshot["running"]:
+        print(file=out)
+        print_table(RUNNING_HEADERS, _running_rows(snapshot), title="running jobs", out=out)
+        print(file=out)
     for line in summary_lines(snapshot, sweep):
         print(line, file=out)
 
@@ -108,15 +133,18 @@ def _rows(snapshot: dict) -> list[list]:
 
 def _watch(engine, sweep: str | None, interval: float) -> None:
     """Refresh until Ctrl-C: a rich Live view on a terminal, one printout per interval otherwise."""
+    from aectl.progress import ProgressReader
+
+    reader = ProgressReader(engine, sweep)  # one for every refresh: configurations parsed once
     try:
         with CtrlC() as ctrl_c:
             if sys.stdout.isatty():
-                _watch_live(engine, sweep, interval, ctrl_c)
+                _watch_live(engine, sweep, interval, ctrl_c, reader)
                 return
             while not ctrl_c.pressed:
                 stamp = datetime.datetime.now().isoformat(sep=" ", timespec="seconds")
                 print(f"-- {stamp} (every {interval:g} s, Ctrl-C to stop)")
-                print_status(read_status(engine, sweep), sweep)
+                print_status(read_status(engine, sweep, reader), sweep)
                 print(flush=True)
                 ctrl_c.wait(interval)
     except KeyboardInterrupt:  # a second Ctrl-C while the handler was being restored
@@ -161,14 +189,14 @@ class CtrlC:
             self._waiting = False
 
 
-def _watch_live(engine, sweep: str | None, interval: float, ctrl_c: CtrlC) -> None:
+def _watch_live(engine, sweep: str | None, interval: float, ctrl_c: CtrlC, reader) -> None:
     from rich.console import Group
     from rich.live import Live
     from rich.table import Table
     from rich.text import Text
 
     def view():
-        snapshot = read_status(engine, sweep)
+        snapshot = read_status(engine, sweep, reader)
         stamp = datetime.datetime.now().isoformat(sep=" ", timespec="seconds")
         if not snapshot["groups"]:
             return Text(f"{stamp}: no sweeps yet")
@@ -177,7 +205,13 @@ def _watch_live(engine, sweep: str | None, interval: float, ctrl_c: CtrlC) -> No
             table.add_column(header, justify="right" if i >= 4 else "left")
         for row in _rows(snapshot):
             table.add_row(*map(str, row))
-        return Group(table, *(Text(line) for line in summary_lines(snapshot, sweep)))
+        running = Table(title="running jobs", title_justify="left")
+        for header in RUNNING_HEADERS:
+            running.add_column(header)
+        for row in _running_rows(snapshot):
+            running.add_row(*map(str, row))
+        return Group(table, *([running] if snapshot["running"] else []),
+                     *(Text(line) for line in summary_lines(snapshot, sweep)))
 
     with Live(view(), auto_refresh=False) as live:
         while True:

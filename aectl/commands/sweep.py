@@ -38,13 +38,15 @@ def create(
     Example: aectl sweep create bimodal-ae --runs 2 --train-steps 100 --grid-stride 2 --name bimodal-ae-smoke
     """
     from aectl import sweeps
-    from aectl.console import display_url, print_table
+    from aectl.console import Ticker, display_url, print_table
     from aectl.costs import hours_text
     from aectl.db import DatabaseError, make_engine, resolve_url
 
     with user_errors():
-        plan = sweeps.plan_sweep(sweeps.load_sweep(source), runs=runs, train_steps=train_steps,
-                                 grid_stride=grid_stride, name=name)
+        spec = sweeps.load_sweep(source)
+        with Ticker(f"building the configurations of {spec.name}") as ticker:
+            plan = sweeps.plan_sweep(spec, runs=runs, train_steps=train_steps, grid_stride=grid_stride,
+                                     name=name, progress=ticker)
         groups = plan.groups()
         if dry_run:
             cost = _estimates([plan])[0] if estimate else None
@@ -87,12 +89,22 @@ def _estimates(plans: list) -> list:
     import sys
 
     from aectl import costs
+    from aectl.console import Ticker
 
     cache = costs.CostCache()
-    if cache.missing(config for plan in plans for config in plan.configs.values()):
-        print(f"timing short runs of the kinds of run not yet measured on this machine (cached in "
-              f"{cache.path}) ...", file=sys.stderr)
+    untimed = cache.untimed(config for plan in plans for config in plan.configs.values())
     try:
+        if untimed:
+            print(f"timing short runs of the {len(untimed)} kinds of run not yet measured on this machine "
+                  f"(cached in {cache.path}) ...", file=sys.stderr)
+            with Ticker("kinds of run timed", quiet_s=0.0) as ticker:
+                for done, config in enumerate(untimed, 1):
+                    cache.get(config)
+                    ticker(done, len(untimed))
+        if cache.busy:
+            print(f"warning: {cache.busy} of this machine's cached timings were made while it was busy "
+                  f"(load average above {costs.BUSY_LOAD_PER_CORE:g} per core), so the estimates may run "
+                  "high; they are timed again when the machine is quieter", file=sys.stderr)
         return [costs.estimate(plan, cache) for plan in plans]
     finally:
         cache.save()
@@ -111,13 +123,17 @@ def list_(
     Example: aectl sweep list --presets --procs 2
     """
     from aectl import sweeps
-    from aectl.console import print_table
+    from aectl.console import Ticker, print_table
     from aectl.costs import hours_text
 
     with user_errors():
         if presets:
             names = sweeps.preset_names()
-            plans = [sweeps.plan_sweep(sweeps.load_sweep(name)) for name in names]
+            plans = []
+            with Ticker("presets read") as ticker:
+                for name in names:
+                    plans.append(sweeps.plan_sweep(sweeps.load_sweep(name)))
+                    ticker(len(plans), len(names))
             estimates = _estimates(plans) if estimate else [None] * len(plans)
             rows = []
             for name, plan, found in zip(names, plans, estimates):
