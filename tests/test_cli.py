@@ -328,12 +328,12 @@ def test_status_shows_throughput_and_eta(tmp_path):
     speed = status["throughput"]
     assert (speed["finished_10min"], speed["finished_1h"]) == (2, 3)
     assert speed["rate_per_h"] == pytest.approx(2 / 600 * 3600)        # 12 jobs an hour
-    assert speed["eta_s"] == pytest.approx(300)                         # the 1 job left, at that rate
+    assert status["eta"]["eta_s"] is None and status["eta"]["uncosted"] == 1   # never timed, no results
     shown = aectl("status", db=url)
     assert shown.returncode == 0, shown.stderr
     lines = shown.stdout.splitlines()
     assert "throughput: 2 jobs finished in the last 10 min, 3 in the last hour (12 jobs/h)" in lines
-    assert "ETA: 5m00s for 1 job pending or running at that rate" in lines
+    assert any(line.startswith("ETA: unknown for 1 job pending or running: no cost is known") for line in lines)
     assert "SECONDS (3) is the refresh interval of --watch" in _one_line_error(aectl("status", "3", db=url))
 
 

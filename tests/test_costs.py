@@ -180,3 +180,42 @@ def test_preset_list_and_dry_run_print_the_estimates(tmp_path):
     assert not (tmp_path / "none.db").exists()
     plain = run_cli("sweep", "list", "--presets", "--no-estimate", cache_dir=tmp_path / "unused")
     assert plain.returncode == 0 and "core time" not in plain.stdout and not (tmp_path / "unused").exists()
+
+
+def test_a_timing_made_on_a_busy_machine_is_redone_when_it_is_quiet_and_warned_of_until_then(tmp_path, monkeypatch):
+    path = tmp_path / "costs.json"
+    config = RunConfig.build("ddpg", "Bimodal")
+    monkeypatch.setattr(costs, "load_per_core", lambda: 3.0)       # six processes per core
+    cache = CostCache(path)
+    busy = cache.get(config)                                        # the real probe, load recorded
+    assert busy.load == 3.0 and busy.timed_busy and cache.busy == 1
+    cache.save()
+    timed = []
+    monkeypatch.setattr(costs, "measure", lambda c: timed.append(c) or RunCost(1e-3, 1e-2, 0.1))
+    still_busy = CostCache(path)
+    assert still_busy.get(config) == busy and timed == []           # busy still: timing again won't help
+    assert still_busy.untimed([config]) == [] and still_busy.busy == 1
+    monkeypatch.setattr(costs, "load_per_core", lambda: 0.1)       # the machine is quiet now
+    quiet = CostCache(path)
+    assert quiet.untimed([config]) == [config]
+    assert quiet.get(config) == RunCost(1e-3, 1e-2, 0.1) and timed == [config]
+    assert quiet.busy == 0
+    quiet.save()
+    assert CostCache(path).get(config).load == 0.1 and len(timed) == 1
+
+
+def test_estimates_warn_of_timings_made_on_a_busy_machine(tmp_path, monkeypatch, capsys):
+    from aectl.commands.sweep import _estimates
+
+    monkeypatch.setenv("AECTL_CACHE_DIR", str(tmp_path / "cache"))
+    monkeypatch.setattr(costs, "load_per_core", lambda: 2.0)       # busy now, as when it was timed
+    cache = CostCache()
+    plan = sweeps.plan_sweep(sweeps.load_sweep("bimodal-ae"), runs=1, grid_stride=4)
+    fill(cache, [plan], RunCost(1e-3, 1e-2, load=2.5))
+    cache.save()
+    (estimate,) = _estimates([plan])
+    assert estimate.core_seconds > 0
+    err = capsys.readouterr().err
+    assert "timing short runs" not in err                          # nothing re-timed while busy
+    assert f"warning: {len({costs.cost_kind(c) for c in plan.configs.values()})} of this machine's cached " \
+           "timings were made while it was busy (load average above 0.5 per core)" in err

@@ -15,7 +15,7 @@ from types import SimpleNamespace
 import pytest
 from sqlalchemy import func, insert, select
 
-from aectl import queue
+from aectl import progress, queue
 from aectl.db import Config, Evaluation, Job, Result, Sweep, SweepMember, db_now, init_schema, make_engine
 
 NUM_JOBS = 300
@@ -251,11 +251,7 @@ def test_throughput_counts_from_when_work_began(url):
             conn.execute(Job.__table__.update().where(Job.id == job_id).values(
                 state="done", started_at=now - started, finished_at=now - finished))
         conn.execute(Job.__table__.update().where(Job.id == 4).values(state="running"))
-    speed = queue.throughput(engine)
+    speed = progress.throughput(engine)
     assert (speed["finished_10min"], speed["finished_1h"]) == (3, 3)
     # Work began 120 s ago, not 10 minutes ago: 3 jobs in 2 minutes is 90 an hour.
     assert speed["rate_per_h"] == pytest.approx(90, rel=0.02)
-    counts = queue.state_counts(engine)
-    assert queue.eta_seconds(counts, speed["rate_per_h"]) == pytest.approx(80, rel=0.02)  # 2 left
-    assert queue.eta_seconds({"pending": 0, "running": 0}, None) == 0.0
-    assert queue.eta_seconds(counts, None) is None

@@ -79,18 +79,20 @@ def summary_lines(snapshot: dict, sweep: str | None) -> list[str]:
                  f"{speed['finished_1h']} in the last hour"
                  + (f" ({rate:,.0f} jobs/h)" if rate and rate >= 10 else f" ({rate:.2g} jobs/h)" if rate else ""))
     remaining = totals["pending"] + totals["running"]
-    left_out = (f"; {_jobs(eta['uncosted'])} of kinds not timed on this machine left out "
-                "(`aectl sweep create NAME --dry-run` times them)" if eta["uncosted"] else "")
+    timing = "`aectl sweep create NAME --dry-run` times them"
     if remaining == 0:
         lines.append("ETA: nothing left to run")
     elif eta["eta_s"] is None:
-        lines.append(f"ETA: unknown for {_jobs(remaining)} pending or running (no cost known for them{left_out})")
+        lines.append(f"ETA: unknown for {_jobs(remaining)} pending or running: no cost is known for "
+                     f"them on this machine ({timing})")
     else:
         workers = eta["workers"]
         pace = f", the cost model x{eta['pace']:.2g} as recent jobs ran" if eta["pace"] else ""
+        left_out = (f"; {_jobs(eta['uncosted'])} of kinds not timed on this machine left out ({timing})"
+                    if eta["uncosted"] else "")
         lines.append(f"ETA: {format_duration(eta['eta_s'])} for {_jobs(remaining)} pending or running "
-                     f"with {workers} worker{'' if workers == 1 else 's'} (each job weighed by its cost{pace}"
-                     f"{left_out})")
+                     f"with {workers} worker{'' if workers == 1 else 's'} (each job weighed by its cost"
+                     f"{pace}){left_out}")
     return lines
 
 
