@@ -26,9 +26,13 @@ import tempfile
 import time
 from pathlib import Path
 
+from typing import TYPE_CHECKING
+
 from aectl import __version__
 from aectl.build import code_fingerprint
-from aectl.config import RunConfig
+
+if TYPE_CHECKING:  # at run time only measure() needs the runner, and imports it (and torch) itself
+    from aectl.config import RunConfig
 
 # Parameters that change values, never the amount of arithmetic of a step.
 COST_FREE_PARAMS = ("gamma", "tau", "rho", "eval_action", "exploration")
@@ -73,12 +77,14 @@ class RunCost:
         return self.training_seconds(protocol) + self.evaluation_seconds(protocol)
 
 
-def cost_kind(config: RunConfig) -> str:
-    """The configuration with what does not change its cost left out, as canonical JSON."""
-    params = {name: value for name, value in config.params.items()
+def cost_kind(config: RunConfig | dict) -> str:
+    """The configuration (or its stored JSON form, as a dict) with what does not change its cost
+    left out, as canonical JSON."""
+    fields = config if isinstance(config, dict) else dataclasses.asdict(config)
+    params = {name: value for name, value in fields["params"].items()
               if name not in COST_FREE_PARAMS and not name.endswith(COST_FREE_SUFFIXES)}
-    protocol = {name: config.protocol[name] for name in ("batch_size", "eval_episodes")}
-    return json.dumps([config.agent, config.env_id, config.env_kwargs, params, protocol],
+    protocol = {name: fields["protocol"][name] for name in ("batch_size", "eval_episodes")}
+    return json.dumps([fields["agent"], fields["env_id"], fields["env_kwargs"], params, protocol],
                       sort_keys=True, separators=(",", ":"))
 
 
@@ -160,9 +166,10 @@ def default_cache_path() -> Path:
 def machine_key() -> str:
     """What a measurement is valid for: this host, its processor, this aectl (its version and its
     code: an editable install changes without a new version) and this torch."""
-    import torch
+    from importlib import metadata
 
-    return (f"{host_key()}|aectl {__version__} {code_fingerprint()}|torch {torch.__version__}")
+    # The installed distribution's version is torch.__version__, read without importing torch.
+    return (f"{host_key()}|aectl {__version__} {code_fingerprint()}|torch {metadata.version('torch')}")
 
 
 def host_key() -> str:

@@ -111,16 +111,16 @@ class ProgressReader:
     def _config(self, config_id: str, spec: str | None = None) -> tuple:
         """(agent, env, train_steps, the cost model's seconds or None) of a configuration."""
         if config_id not in self._configs:
-            from aectl.config import RunConfig
             from aectl.costs import cost_kind
 
             if spec is None:
                 with self.engine.connect() as conn:
                     spec = conn.execute(select(Config.spec).where(Config.id == config_id)).scalar_one()
-            config = RunConfig(**json.loads(spec))
+            config = json.loads(spec)   # as stored: no agent code (nor torch) needed to read it
             cost = self.cache.costs.get(cost_kind(config))
-            self._configs[config_id] = (config.agent, config.env, int(config.protocol["train_steps"]),
-                                        cost.run_seconds(config.protocol) if cost else None)
+            protocol = config["protocol"]
+            self._configs[config_id] = (config["agent"], config["env"], int(protocol["train_steps"]),
+                                        cost.run_seconds(protocol) if cost else None)
         return self._configs[config_id]
 
     def _pending_costs(self) -> tuple[float | None, float | None, int]:

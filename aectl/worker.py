@@ -531,19 +531,21 @@ class Monitor(threading.Thread):
 
     def _run_rich(self) -> None:
         from rich.console import Console
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+        from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeElapsedColumn
+        from rich.progress import Progress as ProgressBar
 
-        columns = [TextColumn("[bold]jobs"), BarColumn(), MofNCompleteColumn(),
-                   TextColumn("running {task.fields[running]}  failed {task.fields[failed]}  "
-                              "ETA {task.fields[eta]}"), TimeElapsedColumn(), TextColumn("{task.fields[steps]}")]
-        with Progress(*columns, console=Console(file=self.out), transient=False) as bar:
+        columns = [TextColumn("[bold]jobs"), BarColumn(bar_width=20), MofNCompleteColumn(), TimeElapsedColumn(),
+                   TextColumn("ETA {task.fields[eta]}  failed {task.fields[failed]}  "
+                              "running {task.fields[running]}{task.fields[steps]}")]
+        with ProgressBar(*columns, console=Console(file=self.out), transient=False) as bar:
             task = bar.add_task("jobs", total=None, running=0, failed=0, eta="unknown", steps="")
 
             def show() -> None:
                 now = self.read()
                 bar.update(task, total=sum(now.counts.values()),
                            completed=now.counts["done"] + now.counts["failed"], running=now.counts["running"],
-                           failed=now.counts["failed"], eta=eta_text(now), steps=running_summary(now.running))
+                           failed=now.counts["failed"], eta=eta_text(now),
+                           steps=f" ({running_summary(now.running, limit=2)})" if now.running else "")
 
             show()
             while not self.finished.wait(self.every):

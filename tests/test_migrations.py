@@ -145,3 +145,20 @@ def test_upgrade_creates_any_table_of_the_metadata_the_database_lacks(url):
         engine.dispose()
     finally:
         Base.metadata.remove(extra)
+
+
+def test_two_upgrades_at_once_change_the_database_once(url):
+    import threading
+
+    url = version_1_database(url)
+    engines = [make_engine(url) for _ in range(2)]
+    outcomes: list = []
+    threads = [threading.Thread(target=lambda e=e: outcomes.append(migrations.upgrade(e))) for e in engines]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join(timeout=120)
+    assert sorted((o.from_version, o.columns) for o in outcomes) == [(1, ("jobs.step",)), (2, ())]
+    for engine in engines:
+        engine.dispose()
+    assert current_rows(url)["schema_info"] == [("schema_version", str(SCHEMA_VERSION))]
