@@ -7,18 +7,19 @@ and checkpoints (aectl/runner.py) are valid only for the build that made them.
 from __future__ import annotations
 
 import hashlib
-import importlib.util
 from pathlib import Path
 
 
 def code_fingerprint() -> str:
     """A hash of the source of everything a run executes (aectl, agents, envs)."""
+    import agents
+    import envs
+
+    import aectl
+
     digest = hashlib.sha256()
-    for package in ("aectl", "agents", "envs"):
-        # Found, not imported: a command that only reads the database (status) never loads torch.
-        spec = importlib.util.find_spec(package)
-        assert spec is not None and spec.origin is not None, package
-        root = Path(spec.origin).parent
+    for package in (aectl, agents, envs):
+        root = Path(package.__file__).parent
         for path in sorted(root.rglob("*.py")):
             digest.update(path.relative_to(root.parent).as_posix().encode())
             digest.update(path.read_bytes())

@@ -136,10 +136,9 @@ class ProgressReader:
                 select(jobs.c.config_id, Result.wall_time).join(Result, Result.job_id == jobs.c.id)
                 .where(jobs.c.finished_at.is_not(None))
                 .order_by(jobs.c.finished_at.desc()).limit(PACE_SAMPLE))).all()
-            measured = dict(conn.execute(
+            measured = dict(conn.execute(self._scoped(
                 select(jobs.c.config_id, func.avg(Result.wall_time)).join(Result, Result.job_id == jobs.c.id)
-                .where(jobs.c.config_id.in_([row.config_id for row in pending]))
-                .group_by(jobs.c.config_id)).all()) if pending else {}
+                .group_by(jobs.c.config_id))).all()) if pending else {}
         pace = self._pace(latest)
         seconds, uncosted = None, 0
         for config_id, spec, count in pending:
