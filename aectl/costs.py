@@ -2,6 +2,7 @@
 
     estimate(plan)       core-seconds of every job of a plan, by (label, agent, env) and in all
     CostCache            measured costs, kept in a JSON file so that a machine measures each kind once
+                         (again when it was measured while other work kept the machine busy)
 
 A run's cost is modelled as ``train_steps x step + evaluations x evaluation``: ``step`` is one
 training step with its update (the agent acting, the environment stepping, one minibatch update),
@@ -25,9 +26,13 @@ import tempfile
 import time
 from pathlib import Path
 
+from typing import TYPE_CHECKING
+
 from aectl import __version__
 from aectl.build import code_fingerprint
-from aectl.config import RunConfig
+
+if TYPE_CHECKING:  # at run time only measure() needs the runner, and imports it (and torch) itself
+    from aectl.config import RunConfig
 
 # Parameters that change values, never the amount of arithmetic of a step.
 COST_FREE_PARAMS = ("gamma", "tau", "rho", "eval_action", "exploration")
@@ -38,10 +43,28 @@ TIMED_SECONDS = 0.1          # timing stops after this long ...
 TIMED_STEPS = (5, 200)       # ... but never before the first number, nor after the second
 
 
+# A probe timed while other work kept more than this share of the cores busy (1-minute load
+# average per core) ran slower than the workers will: it is timed again once the machine is quieter.
+BUSY_LOAD_PER_CORE = 0.5
+
+
+def load_per_core() -> float | None:
+    """The 1-minute load average per core, None where the system does not say."""
+    try:
+        return os.getloadavg()[0] / (os.cpu_count() or 1)
+    except (AttributeError, OSError):
+        return None
+
+
 @dataclasses.dataclass(frozen=True)
 class RunCost:
     step_s: float            # one training step with its update
     evaluation_s: float      # one evaluation (all its episodes)
+    load: float | None = None  # load_per_core() when it was timed (None: not recorded)
+
+    @property
+    def timed_busy(self) -> bool:
+        return self.load is not None and self.load > BUSY_LOAD_PER_CORE
 
     def training_seconds(self, protocol: dict) -> float:
         return protocol["train_steps"] * self.step_s
@@ -54,12 +77,14 @@ class RunCost:
         return self.training_seconds(protocol) + self.evaluation_seconds(protocol)
 
 
-def cost_kind(config: RunConfig) -> str:
-    """The configuration with what does not change its cost left out, as canonical JSON."""
-    params = {name: value for name, value in config.params.items()
+def cost_kind(config: RunConfig | dict) -> str:
+    """The configuration (or its stored JSON form, as a dict) with what does not change its cost
+    left out, as canonical JSON."""
+    fields = config if isinstance(config, dict) else dataclasses.asdict(config)
+    params = {name: value for name, value in fields["params"].items()
               if name not in COST_FREE_PARAMS and not name.endswith(COST_FREE_SUFFIXES)}
-    protocol = {name: config.protocol[name] for name in ("batch_size", "eval_episodes")}
-    return json.dumps([config.agent, config.env_id, config.env_kwargs, params, protocol],
+    protocol = {name: fields["protocol"][name] for name in ("batch_size", "eval_episodes")}
+    return json.dumps([fields["agent"], fields["env_id"], fields["env_kwargs"], params, protocol],
                       sort_keys=True, separators=(",", ":"))
 
 
@@ -78,6 +103,7 @@ def measure(config: RunConfig) -> RunCost:
         **config.protocol, "train_steps": batch + WARM_UP_UPDATES + TIMED_STEPS[1] + 1, "eval_every": 10**9})
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
+    load = load_per_core()  # before the probe adds its own
     run = Run(probe, seed=0)
     try:
         run.begin(evaluate=False)
@@ -98,7 +124,7 @@ def measure(config: RunConfig) -> RunCost:
     finally:
         run.close()
         torch.set_num_threads(threads)
-    return RunCost(step_s, evaluation_s)
+    return RunCost(step_s, evaluation_s, load)
 
 
 def _evaluation_seconds(run) -> float:
@@ -140,9 +166,10 @@ def default_cache_path() -> Path:
 def machine_key() -> str:
     """What a measurement is valid for: this host, its processor, this aectl (its version and its
     code: an editable install changes without a new version) and this torch."""
-    import torch
+    from importlib import metadata
 
-    return (f"{host_key()}|aectl {__version__} {code_fingerprint()}|torch {torch.__version__}")
+    # The installed distribution's version is torch.__version__, read without importing torch.
+    return (f"{host_key()}|aectl {__version__} {code_fingerprint()}|torch {metadata.version('torch')}")
 
 
 def host_key() -> str:
@@ -163,14 +190,37 @@ class CostCache:
         self.changed = False
 
     def get(self, config: RunConfig) -> RunCost:
+        """The cost of ``config``'s kind, timed now if it is not cached, or was timed on a busy
+        machine and this one is quiet now (timing it on a busy machine again would not help)."""
         kind = cost_kind(config)
-        if kind not in self.costs:
+        if self._needs_timing(kind):
             self.costs[kind] = measure(config)
             self.changed = True
         return self.costs[kind]
 
+    def _needs_timing(self, kind: str) -> bool:
+        if kind not in self.costs:
+            return True
+        if not self.costs[kind].timed_busy:
+            return False
+        # Quiet now, and by a margin: a load hovering around the threshold does not re-time every time.
+        load = load_per_core()
+        return load is not None and load <= min(BUSY_LOAD_PER_CORE, self.costs[kind].load / 2)
+
+    def untimed(self, configs) -> list[RunConfig]:
+        """One configuration of each kind among ``configs`` that ``get`` would time."""
+        kinds: dict[str, RunConfig] = {}
+        for config in configs:
+            kinds.setdefault(cost_kind(config), config)
+        return [config for kind, config in kinds.items() if self._needs_timing(kind)]
+
     def missing(self, configs) -> int:
-        return len({cost_kind(c) for c in configs} - set(self.costs))
+        return len(self.untimed(configs))
+
+    @property
+    def busy(self) -> int:
+        """How many cached kinds were timed on a busy machine."""
+        return sum(cost.timed_busy for cost in self.costs.values())
 
     def save(self) -> None:
         """Write the measurements back (best effort: an unwritable cache only means measuring again)."""
