@@ -29,7 +29,7 @@ from sqlalchemy import inspect, select, update
 from sqlalchemy.engine import Connection, Engine
 from sqlalchemy.schema import CreateColumn
 
-from aectl.db import SCHEMA_VERSION, Base, DatabaseError, SchemaInfo, _first_line
+from aectl.db import SCHEMA_VERSION, Base, DatabaseError, SchemaInfo, _first_line, schema_lock
 
 # Columns each version added to a table that existed before it: (table, column) of the metadata.
 ADDED_COLUMNS: dict[int, tuple[tuple[str, str], ...]] = {
@@ -53,10 +53,8 @@ class Upgrade:
 
 def upgrade(engine: Engine) -> Upgrade:
     """Bring the database to SCHEMA_VERSION in one transaction; refuse one made by a newer aectl."""
-    from aectl.queue import write_transaction
-
     try:
-        with write_transaction(engine) as conn:
+        with schema_lock(engine) as conn:
             version = _locked_version(conn)
             if version > SCHEMA_VERSION:
                 raise DatabaseError(f"the database was created by a newer aectl (schema {version}, this "
