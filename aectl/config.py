@@ -40,16 +40,27 @@ ENV_PROTOCOLS: dict[str, dict[str, int]] = {
 DEFAULT_RUNS = {"Bimodal": 30, "Pendulum": 30, "HalfCheetah": 10, "Hopper": 10, "Ant": 10}
 PROTOCOL_DEFAULTS = {"train_steps": 10_000, "eval_every": 100, "eval_episodes": 10,
                      "batch_size": 32, "buffer_size": 1_000_000}
+# Settings that are off (0) unless given, and then absent from the protocol, so a configuration
+# that does not use them keeps the id it had before they existed. diagnostics_every: record the
+# agent's training diagnostics every N steps (docs/api.md#training-diagnostics).
+OPTIONAL_PROTOCOL = ("diagnostics_every",)
 
 
 def protocol_for(env: str, overrides: dict[str, Any] | None = None) -> dict[str, int]:
     protocol = {**PROTOCOL_DEFAULTS, **ENV_PROTOCOLS.get(env, {})}
     for key, value in (overrides or {}).items():
-        if key not in PROTOCOL_DEFAULTS:
-            raise ConfigError(f"unknown protocol setting {key!r} (known: {', '.join(PROTOCOL_DEFAULTS)})")
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or int(value) != value or value < 1:
-            raise ConfigError(f"protocol setting {key} must be a positive integer, got {value!r}")
-        protocol[key] = int(value)
+        optional = key in OPTIONAL_PROTOCOL
+        if key not in PROTOCOL_DEFAULTS and not optional:
+            known = ", ".join((*PROTOCOL_DEFAULTS, *OPTIONAL_PROTOCOL))
+            raise ConfigError(f"unknown protocol setting {key!r} (known: {known})")
+        if (isinstance(value, bool) or not isinstance(value, (int, float)) or int(value) != value
+                or value < (0 if optional else 1)):
+            kind = "a non-negative integer (0: off)" if optional else "a positive integer"
+            raise ConfigError(f"protocol setting {key} must be {kind}, got {value!r}")
+        if optional and value == 0:
+            protocol.pop(key, None)
+        else:
+            protocol[key] = int(value)
     return protocol
 
 

@@ -12,6 +12,7 @@ Tables:
     jobs           (config, seed), unique; the queue's state lives here
     results        one row per finished job: the summary reports read, episodes packed as arrays
     evaluations    the evaluation curve, one row per evaluation point
+    diagnostics    training diagnostics of a job that recorded them: one row per (step, name)
 """
 
 from __future__ import annotations
@@ -113,6 +114,17 @@ class Evaluation(Base):
     std: Mapped[float | None] = mapped_column(Float, nullable=True)
 
 
+class Diagnostic(Base):
+    """A value the agent reported about its update at ``step`` (protocol diagnostics_every; NULL:
+    not finite). Written with the job's result, in the same transaction."""
+
+    __tablename__ = "diagnostics"
+    job_id: Mapped[int] = mapped_column(ForeignKey("jobs.id", ondelete="CASCADE"), primary_key=True)
+    step: Mapped[int] = mapped_column(Integer, primary_key=True)
+    name: Mapped[str] = mapped_column(String(64), primary_key=True)
+    value: Mapped[float | None] = mapped_column(Float, nullable=True)
+
+
 def pack(values, dtype) -> bytes:
     """An array as little-endian bytes: compact, exact, and readable by numpy anywhere."""
     return np.asarray(values, dtype=np.dtype(dtype).newbyteorder("<")).tobytes()
@@ -211,6 +223,12 @@ def init_schema(engine: Engine) -> None:
         raise
     except Exception as error:
         raise DatabaseError(f"cannot initialise the database: {_first_line(error)}") from None
+
+
+def has_table(bind, model) -> bool:
+    """Whether the database holds ``model``'s table: one made before that table existed lacks it
+    until `aectl db upgrade` adds it, and commands that only read must still work there."""
+    return inspect(bind).has_table(model.__tablename__)
 
 
 def check_schema(engine: Engine) -> None:

@@ -11,10 +11,11 @@ A job moves  pending -> running -> done | failed,  and back to pending when its 
                claim_variants then takes the pending jobs that one training can serve with it.
     heartbeat  renews the lease; False when the job is no longer ours
     finish     fenced: accepted only while the job is running under the same worker AND attempt that
-               claimed it; the result, its evaluation curve and state='done' go in one transaction
+               claimed it; the result, its evaluation curve, its training diagnostics (if it
+               recorded any) and state='done' go in one transaction
     reclaim    expired leases go back to pending, or to failed once max_attempts are used up
     requeue    `aectl retry`: failed or diverged jobs back to pending (a diverged run's result and
-               curve are deleted in the same transaction)
+               curve and diagnostics are deleted in the same transaction)
 
 Every time that decides ownership comes from the database's clock (``db_now()``), never a worker's.
 """
@@ -32,8 +33,9 @@ from typing import Any, Iterable, Iterator
 from sqlalchemy import String, and_, case, cast, exists, func, insert, select, update
 from sqlalchemy.engine import Connection, Engine
 
-from aectl.db import (JOB_STATES, Config, DatabaseError, Evaluation, Job, Result, Sweep, SweepMember,
-                      begin_immediate, check_schema, db_now, make_engine, pack, resolve_url)
+from aectl.db import (JOB_STATES, Config, DatabaseError, Diagnostic, Evaluation, Job, Result, Sweep,
+                      SweepMember, begin_immediate, check_schema, db_now, has_table, make_engine, pack,
+                      resolve_url)
 
 DEFAULT_LEASE_S = 300.0
 DEFAULT_MAX_ATTEMPTS = 3
@@ -215,6 +217,8 @@ def finish(engine: Engine, job: ClaimedJob, result: Any, provenance: dict | None
     curve = [{"job_id": job.id, "idx": i, "step": int(step), "mean": _number(mean), "std": _number(std)}
              for i, (step, mean, std) in enumerate(zip(result.eval_steps, result.eval_means,
                                                        result.eval_stds))]
+    diagnostics = [{"job_id": job.id, "step": int(step), "name": str(name), "value": _number(value)}
+                   for step, name, value in getattr(result, "diagnostics", ())]
     with write_transaction(engine) as conn:
         marked = conn.execute(update(jobs).where(_held(job))
                               .values(state="done", finished_at=db_now(), lease_expires=None,
@@ -224,6 +228,8 @@ def finish(engine: Engine, job: ClaimedJob, result: Any, provenance: dict | None
         conn.execute(insert(Result.__table__), [summary])
         if curve:
             conn.execute(insert(Evaluation.__table__), curve)
+        if diagnostics:
+            conn.execute(insert(Diagnostic.__table__), diagnostics)
     return True
 
 
@@ -285,8 +291,8 @@ def requeue(engine: Engine, *, failed: bool = True, diverged: bool = False, swee
     """Failed and/or diverged jobs in the scope back to pending with a fresh attempt count.
 
     A diverged run is a finished job with a result; its result and evaluation rows are deleted in
-    the same transaction that makes it pending again, so the database never holds a pending job
-    with a result, nor a result without its job being done. ``dry_run`` only counts.
+    the same transaction that makes it pending again (its diagnostics too), so the database never
+    holds a pending job with a result, nor a result without its job being done. ``dry_run`` only counts.
     """
     scope = _selection(sweep, labels, agents, envs)
     diverged_result = exists().where(Result.job_id == jobs.c.id, Result.diverged)
@@ -305,8 +311,11 @@ def requeue(engine: Engine, *, failed: bool = True, diverged: bool = False, swee
             # (SQLite holds the write lock since BEGIN IMMEDIATE).
             ids[kind] = ([] if condition is None else
                          list(conn.execute(select(jobs.c.id).where(condition).with_for_update()).scalars()))
+        diagnostics = has_table(conn, Diagnostic)
         for part in chunks(ids["diverged"]):
             conn.execute(Evaluation.__table__.delete().where(Evaluation.job_id.in_(part)))
+            if diagnostics:
+                conn.execute(Diagnostic.__table__.delete().where(Diagnostic.job_id.in_(part)))
             conn.execute(Result.__table__.delete().where(Result.job_id.in_(part)))
         for kind, state in (("failed", "failed"), ("diverged", "done")):
             counts[kind] = 0

@@ -7,6 +7,11 @@
         at episode end: record its return and length, reset
         every eval_every steps: evaluate the greedy policy (no exploration) in separate envs
 
+With ``diagnostics_every`` N in the protocol, the update of every N-th step is recorded: what the
+agent notes about it (losses, mean Q, ...: agents/diagnostics.py) goes into the result's
+``diagnostics``. The agent computes those values only for the updates recorded and draws no random
+number for them, so a run with diagnostics trains and evaluates bit for bit as one without.
+
 The runner knows agents and environments but nothing of databases. Every random source derives
 from the seed, so the same (config, seed) gives bitwise the same result on the same machine. A NaN
 or infinity in a loss, an action or a return ends the run as *diverged*, keeping the evaluations
@@ -70,6 +75,8 @@ class RunResult:
     steps: int            # environment steps actually taken
     wall_time: float      # seconds, summed over the segments of a resumed run
     resumed_at: list[int] = dataclasses.field(default_factory=list)  # steps it resumed from a checkpoint
+    # [step, name, value] of every update recorded (protocol diagnostics_every; agents/diagnostics.py)
+    diagnostics: list[list] = dataclasses.field(default_factory=list)
 
     @property
     def score(self) -> float:
@@ -408,8 +415,7 @@ class Run:
         self.episode_return += float(reward)
         self.episode_length += 1
         if len(buffer) > proto["batch_size"]:
-            with flushing_denormals():
-                loss = agent.update(buffer.sample(proto["batch_size"]))
+            loss = self.update(buffer.sample(proto["batch_size"]), t)
             if not math.isfinite(loss):
                 raise Diverged("non-finite loss")
         if terminated or truncated:
@@ -425,6 +431,19 @@ class Run:
             self.obs = next_obs
         if t % proto["eval_every"] == 0:
             self.record_evaluation(t)
+
+    def update(self, batch, t: int) -> float:
+        """The agent's update at step t; every diagnostics_every steps it also records what the
+        agent notes about it, for every configuration still running (they share the training)."""
+        every = self.protocol.get("diagnostics_every", 0)
+        if not every or t % every:
+            with flushing_denormals():
+                return self.agent.update(batch)
+        with flushing_denormals(), self.agent.recording_diagnostics() as noted:
+            loss = self.agent.update(batch)
+        for member in self.live():
+            member.result.diagnostics.extend([t, name, value] for name, value in noted.items())
+        return loss
 
     def train(self, should_stop: Callable[[], bool] | None = None,
               checkpoint: Checkpoint | None = None) -> RunResult:

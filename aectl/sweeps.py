@@ -91,7 +91,7 @@ class Member:
 class SweepPlan:
     name: str
     spec: SweepSpec
-    scale: dict                    # overrides: {"runs": .., "train_steps": .., "grid_stride": ..}
+    scale: dict                    # overrides: {"runs": .., "train_steps": .., "grid_stride": .., "diagnostics_every": ..}
     members: tuple[Member, ...]
 
     @property
@@ -311,16 +311,20 @@ def coarsen(table: dict[str, Any], stride: int | None) -> dict[str, Any]:
 
 
 def plan_sweep(spec: SweepSpec, *, runs: int | None = None, train_steps: int | None = None,
-               grid_stride: int | None = None, name: str | None = None) -> SweepPlan:
+               grid_stride: int | None = None, name: str | None = None,
+               diagnostics_every: int | None = None) -> SweepPlan:
     """Build and validate every RunConfig of the sweep; nothing is written anywhere.
 
     ``runs`` replaces every experiment's number of runs; ``train_steps`` replaces every experiment's
     training length (which makes new configurations: the protocol is part of a config's identity);
-    ``grid_stride`` keeps every k-th value of each swept list (see ``coarsen``).
+    ``grid_stride`` keeps every k-th value of each swept list (see ``coarsen``);
+    ``diagnostics_every`` has every run record its training diagnostics every that many steps
+    (new configurations too: they record what the others do not, and train bit for bit the same).
     """
     runs = _positive_int(runs, "--runs")
     train_steps = _positive_int(train_steps, "--train-steps")
     grid_stride = _positive_int(grid_stride, "--grid-stride")
+    diagnostics_every = _positive_int(diagnostics_every, "--diagnostics-every")
     if name is not None and not NAME_PATTERN.match(name):
         raise SweepError(f"--name: must be letters, digits and . _ + -, got {name!r}")
     members: dict[tuple[str, str], Member] = {}
@@ -328,6 +332,8 @@ def plan_sweep(spec: SweepSpec, *, runs: int | None = None, train_steps: int | N
         protocol = dict(experiment.protocol)
         if train_steps is not None:
             protocol["train_steps"] = train_steps
+        if diagnostics_every is not None:
+            protocol["diagnostics_every"] = diagnostics_every
         seeds = runs or experiment.runs or spec.runs or DEFAULT_RUNS.get(experiment.env, FALLBACK_RUNS)
         for env_kwargs in expand_grid(coarsen(experiment.env_kwargs, grid_stride)):
             for params in expand_grid(coarsen(experiment.params, grid_stride)):
@@ -345,6 +351,7 @@ def plan_sweep(spec: SweepSpec, *, runs: int | None = None, train_steps: int | N
                     members[key] = member
     # A stride of 1 is the grid as defined: it is not a scale, and must not make a second sweep.
     scale = {key: value for key, value in (("runs", runs), ("train_steps", train_steps),
+                                           ("diagnostics_every", diagnostics_every),
                                            ("grid_stride", grid_stride if grid_stride != 1 else None)) if value}
     return SweepPlan(name or spec.name, spec, scale, tuple(members.values()))
 

@@ -71,6 +71,7 @@ class ActorCritic(Agent):
     key = "ac"
     name = "Actor-Critic"
     Params = ActorCriticParams
+    diagnostic_names = ("q_loss", "actor_loss", "q_mean", "actor_std")
 
     def __init__(self, obs_space, action_space, params: ActorCriticParams, rng: np.random.Generator):
         super().__init__(obs_space, action_space, params, rng)
@@ -98,6 +99,7 @@ class ActorCritic(Agent):
         critic_loss = self.update_critic(batch)
         actor_loss = self.update_actor(batch.obs)
         soft_update(self.critic_target, self.critic, self.params.tau)
+        self.note(q_loss=critic_loss, actor_loss=actor_loss)
         return critic_loss + actor_loss
 
     def update_critic(self, batch: Batch) -> float:
@@ -105,8 +107,10 @@ class ActorCritic(Agent):
             next_action = self.actor(batch.next_obs).sample(1)[:, 0]  # Sarsa: a' ~ pi, not taken
             next_q = self.critic_target(batch.next_obs, next_action)
             target = batch.rewards + self.params.gamma * batch.not_done * next_q
-        loss = F.mse_loss(self.critic(batch.obs, batch.actions), target)
+        q = self.critic(batch.obs, batch.actions)
+        loss = F.mse_loss(q, target)
         descend(self.critic_optimizer, loss)
+        self.note(q_mean=q)
         return loss.item()
 
     def update_actor(self, obs: torch.Tensor) -> float:
@@ -118,4 +122,5 @@ class ActorCritic(Agent):
         log_prob = policy.log_prob(actions[:, :1])[:, 0]
         loss = -(advantage * log_prob).mean()
         descend(self.actor_optimizer, loss)
+        self.note(actor_std=policy.stds)
         return loss.item()

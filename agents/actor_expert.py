@@ -117,6 +117,7 @@ class ActorExpert(Agent):
     key = "ae"
     name = "Actor-Expert"
     Params = ActorExpertParams
+    diagnostic_names = ("q_loss", "actor_loss", "q_mean", "sample_q", "elite_q", "actor_std")
 
     def __init__(self, obs_space, action_space, params: ActorExpertParams, rng: np.random.Generator):
         super().__init__(obs_space, action_space, params, rng)
@@ -166,12 +167,15 @@ class ActorExpert(Agent):
         expert_loss = self.update_expert(batch)
         actor_loss = self.update_actor(batch.obs)
         soft_update(self.target, self.net, self.params.tau)
+        self.note(q_loss=expert_loss, actor_loss=actor_loss)
         return expert_loss + actor_loss
 
     def update_expert(self, batch: Batch) -> float:
         target = batch.rewards + self.params.gamma * batch.not_done * next_state_values(batch, self.target_value)
-        loss = F.mse_loss(self.net.q(batch.obs, batch.actions), target)
+        q = self.net.q(batch.obs, batch.actions)
+        loss = F.mse_loss(q, target)
         descend(self.expert_optimizer, loss)
+        self.note(q_mean=q)
         if self.net.concave:
             self.net.expert.project()
         return loss.item()
@@ -194,6 +198,10 @@ class ActorExpert(Agent):
             net.actor_state.backward(obs, features, d_features, gradients)
         # The Actor's weights only (a shared first layer with them): the Expert's are not touched.
         step_with(self.actor_optimizer, gradients)
+        if self.recording:   # scored as ranked: the Actor's step moved neither these features nor the Expert
+            with torch.no_grad():
+                self.note(sample_q=net.q_from(obs, expert_features, samples),
+                          elite_q=net.q_from(obs, expert_features, elites), actor_std=actor.mixture.stds)
         return loss.item()
 
     def target_value(self, next_obs: torch.Tensor) -> torch.Tensor:

@@ -16,6 +16,7 @@ import numpy as np
 import torch
 from gymnasium import spaces
 
+from agents.diagnostics import DESCRIPTIONS, diagnostic_value
 from agents.noise import OUNoise
 from agents.params import AgentParams, evaluation_choices
 from agents.replay import Batch
@@ -29,6 +30,9 @@ class Agent:
     key: ClassVar[str]
     name: ClassVar[str]
     Params: ClassVar[type[AgentParams]] = AgentParams
+    # What ``note`` may report about an update (agents/diagnostics.py); the runner asks for them.
+    diagnostic_names: ClassVar[tuple[str, ...]] = ()
+    _noted: dict[str, float] | None = None   # the values of the update being recorded, if any
 
     def __init__(self, obs_space: spaces.Box, action_space: spaces.Box, params: AgentParams,
                  rng: np.random.Generator):
@@ -81,6 +85,30 @@ class Agent:
             yield
         finally:
             self.params = trained_with
+
+    # -- diagnostics (agents/diagnostics.py) -----------------------------------------------------
+    @contextlib.contextmanager
+    def recording_diagnostics(self) -> Iterator[dict[str, float]]:
+        """Collect what the updates inside the block ``note``; yields the dict they fill."""
+        self._noted = noted = {}
+        try:
+            yield noted
+        finally:
+            self._noted = None
+
+    @property
+    def recording(self) -> bool:
+        """True inside ``recording_diagnostics``: a value that costs operations is computed only then."""
+        return self._noted is not None
+
+    def note(self, **values) -> None:
+        """Report values of the update under way, while it is recorded; otherwise do nothing."""
+        if self._noted is None:
+            return
+        for name, value in values.items():
+            if name not in self.diagnostic_names or name not in DESCRIPTIONS:
+                raise ValueError(f"{self.key}: diagnostic {name!r} is not among its diagnostic_names")
+            self._noted[name] = diagnostic_value(value)
 
     # -- helpers shared by agents ----------------------------------------------------------------
     def clip(self, actions: torch.Tensor) -> torch.Tensor:

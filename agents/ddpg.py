@@ -78,6 +78,7 @@ class DDPG(Agent):
     key = "ddpg"
     name = "DDPG"
     Params = DDPGParams
+    diagnostic_names = ("q_loss", "actor_loss", "q_mean")
 
     def __init__(self, obs_space, action_space, params: DDPGParams, rng: np.random.Generator):
         super().__init__(obs_space, action_space, params, rng)
@@ -101,13 +102,16 @@ class DDPG(Agent):
         critic_loss = self.update_critic(batch)
         actor_loss = self.update_actor(batch.obs)
         soft_update(self.target, self.net, self.params.tau)
+        self.note(q_loss=critic_loss, actor_loss=actor_loss)
         return critic_loss + actor_loss
 
     def update_critic(self, batch: Batch) -> float:
         with torch.no_grad():
             target = batch.rewards + self.params.gamma * batch.not_done * next_state_values(batch, self.target_value)
-        loss = F.mse_loss(self.net.q(batch.obs, batch.actions), target)
+        q = self.net.q(batch.obs, batch.actions)
+        loss = F.mse_loss(q, target)
         descend(self.critic_optimizer, loss)
+        self.note(q_mean=q)
         return loss.item()
 
     def target_value(self, next_obs: torch.Tensor) -> torch.Tensor:

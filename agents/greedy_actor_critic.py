@@ -77,6 +77,7 @@ class GreedyActorCritic(Agent):
     key = "greedy_ac"
     name = "Greedy Actor-Critic"
     Params = GreedyActorCriticParams
+    diagnostic_names = ("q_loss", "actor_loss", "proposal_loss", "q_mean", "sample_q", "elite_q", "actor_std")
 
     def __init__(self, obs_space, action_space, params: GreedyActorCriticParams,
                  rng: np.random.Generator):
@@ -106,6 +107,7 @@ class GreedyActorCritic(Agent):
         elites = self.top_actions(batch.obs)
         actor_loss = self.update_actor(batch.obs, elites)
         proposal_loss = self.update_proposal(batch.obs, elites)
+        self.note(q_loss=critic_loss, actor_loss=actor_loss, proposal_loss=proposal_loss)
         return critic_loss + actor_loss + proposal_loss
 
     def update_critic(self, batch: Batch) -> float:
@@ -113,19 +115,26 @@ class GreedyActorCritic(Agent):
             next_action = self.actor(batch.next_obs).sample(1)[:, 0]
             next_q = self.critic_target(batch.next_obs, next_action)
             target = batch.rewards + self.params.gamma * batch.not_done * next_q
-        loss = F.mse_loss(self.critic(batch.obs, batch.actions), target)
+        q = self.critic(batch.obs, batch.actions)
+        loss = F.mse_loss(q, target)
         descend(self.critic_optimizer, loss)
+        self.note(q_mean=q)
         return loss.item()
 
     @torch.no_grad()
     def top_actions(self, obs: torch.Tensor) -> torch.Tensor:
         """The proposal's N samples per state, kept where the critic ranks them top: [B, h, D]."""
         samples = self.proposal(obs).sample(self.params.num_samples)
-        return top_by_value(self.critic(obs, samples), samples, self.num_elites)
+        values = self.critic(obs, samples)
+        if self.recording:
+            self.note(sample_q=values, elite_q=values.topk(self.num_elites, dim=1).values)
+        return top_by_value(values, samples, self.num_elites)
 
     def update_actor(self, obs: torch.Tensor, elites: torch.Tensor) -> float:
-        loss = -self.actor(obs).log_prob(elites).mean()
+        policy = self.actor(obs)
+        loss = -policy.log_prob(elites).mean()
         descend(self.actor_optimizer, loss)
+        self.note(actor_std=policy.stds)
         return loss.item()
 
     def update_proposal(self, obs: torch.Tensor, elites: torch.Tensor) -> float:

@@ -89,6 +89,7 @@ class NAF(Agent):
     key = "naf"
     name = "NAF"
     Params = NAFParams
+    diagnostic_names = ("q_loss", "q_mean")
 
     def __init__(self, obs_space, action_space, params: NAFParams, rng: np.random.Generator):
         super().__init__(obs_space, action_space, params, rng)
@@ -113,7 +114,9 @@ class NAF(Agent):
     def update(self, batch: Batch) -> float:
         with torch.no_grad():
             target = batch.rewards + self.params.gamma * batch.not_done * next_state_values(batch, self.target.value)
-        loss = F.mse_loss(self.net.q(batch.obs, batch.actions), target)
+        q = self.net.q(batch.obs, batch.actions)
+        loss = F.mse_loss(q, target)
         descend(self.optimizer, loss)
         soft_update(self.target, self.net, self.params.tau)
+        self.note(q_loss=loss, q_mean=q)
         return loss.item()

@@ -53,6 +53,7 @@ class OptimalQ(Agent):
     key = "optimal_q"
     name = "Optimal Q"
     Params = OptimalQParams
+    diagnostic_names = ("q_loss", "q_mean")
 
     @classmethod
     def check_environment(cls, obs_space, action_space, params: OptimalQParams) -> None:
@@ -98,9 +99,11 @@ class OptimalQ(Agent):
         with torch.no_grad():
             next_q = bootstrapped_values(batch, lambda s: self.grid_max(self.q_target, s)[0])
             target = batch.rewards + self.params.gamma * next_q
-        loss = F.mse_loss(self.q(batch.obs, batch.actions), target)
+        q = self.q(batch.obs, batch.actions)
+        loss = F.mse_loss(q, target)
         descend(self.optimizer, loss)
         soft_update(self.q_target, self.q, self.params.tau)
+        self.note(q_loss=loss, q_mean=q)
         return loss.item()
 
 

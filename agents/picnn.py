@@ -49,6 +49,7 @@ class PICNNAgent(Agent):
     key = "picnn"
     name = "PICNN"
     Params = PICNNParams
+    diagnostic_names = ("q_loss", "q_mean")
 
     def __init__(self, obs_space, action_space, params: PICNNParams, rng: np.random.Generator):
         super().__init__(obs_space, action_space, params, rng)
@@ -71,8 +72,10 @@ class PICNNAgent(Agent):
             next_q = bootstrapped_values(
                 batch, lambda s: self.q_target(s, self.q_target.argmax(s, self.params.bundle_iters)))
             target = batch.rewards + self.params.gamma * next_q
-        loss = F.mse_loss(self.q(batch.obs, batch.actions), target)
+        q = self.q(batch.obs, batch.actions)
+        loss = F.mse_loss(q, target)
         descend(self.optimizer, loss)
         self.q.project()
         soft_update(self.q_target, self.q, self.params.tau)
+        self.note(q_loss=loss, q_mean=q)
         return loss.item()

@@ -130,6 +130,7 @@ class QTOpt(Agent):
     key = "qt_opt"
     name = "QT-Opt"
     Params = QTOptParams
+    diagnostic_names = ("q_loss", "q_mean")
 
     def __init__(self, obs_space, action_space, params: QTOptParams, rng: np.random.Generator):
         super().__init__(obs_space, action_space, params, rng)
@@ -159,7 +160,9 @@ class QTOpt(Agent):
         with torch.no_grad():
             next_q = bootstrapped_values(batch, lambda s: self.q_target(s, self.greedy(s)))
             target = batch.rewards + self.params.gamma * next_q
-        loss = F.mse_loss(self.q(batch.obs, batch.actions), target)
+        q = self.q(batch.obs, batch.actions)
+        loss = F.mse_loss(q, target)
         descend(self.optimizer, loss)
         soft_update(self.q_target, self.q, self.params.tau)
+        self.note(q_loss=loss, q_mean=q)
         return loss.item()

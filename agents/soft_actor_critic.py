@@ -101,6 +101,7 @@ class SoftActorCritic(Agent):
     key = "sac"
     name = "Soft Actor-Critic"
     Params = SoftActorCriticParams
+    diagnostic_names = ("q_loss", "v_loss", "actor_loss", "q_mean", "entropy")
 
     def __init__(self, obs_space, action_space, params: SoftActorCriticParams, rng: np.random.Generator):
         super().__init__(obs_space, action_space, params, rng)
@@ -137,9 +138,13 @@ class SoftActorCritic(Agent):
             next_v = next_state_values(batch, lambda s: self.v_target(s)[:, 0])
             q_target = p.reward_scale * batch.rewards + p.gamma * batch.not_done * next_v
             v_target = q_of_policy - log_prob
-        q_loss = 0.5 * F.mse_loss(self.q(batch.obs, batch.actions), q_target)
+        q = self.q(batch.obs, batch.actions)
+        q_loss = 0.5 * F.mse_loss(q, q_target)
         v_loss = 0.5 * F.mse_loss(self.v(batch.obs)[:, 0], v_target)
         descend(self.value_optimizer, q_loss + v_loss)
 
         soft_update(self.v_target, self.v, p.tau)
+        self.note(q_loss=q_loss, v_loss=v_loss, actor_loss=policy_loss, q_mean=q)
+        if self.recording:
+            self.note(entropy=log_prob.detach().neg())
         return policy_loss.item() + q_loss.item() + v_loss.item()

@@ -88,6 +88,7 @@ class SoftQLearning(Agent):
     key = "sql"
     name = "Soft Q-learning"
     Params = SoftQParams
+    diagnostic_names = ("q_loss", "sampler_loss", "q_mean")
 
     def __init__(self, obs_space, action_space, params: SoftQParams, rng: np.random.Generator):
         super().__init__(obs_space, action_space, params, rng)
@@ -136,6 +137,7 @@ class SoftQLearning(Agent):
         q_loss = self.update_q(batch)
         sampler_loss = self.update_sampler(batch.obs)
         soft_update(self.q_target, self.q_net, self.params.tau)
+        self.note(q_loss=q_loss, sampler_loss=sampler_loss)
         return q_loss + sampler_loss
 
     def update_q(self, batch: Batch) -> float:
@@ -151,8 +153,10 @@ class SoftQLearning(Agent):
                 torch.rand(batch.obs.shape[0], p.value_particles, self.action_dim)
                 next_v = torch.zeros_like(batch.rewards)
             target = p.reward_scale * batch.rewards + p.gamma * batch.not_done * next_v
-        loss = 0.5 * F.mse_loss(self.q_value(self.q_net, batch.obs, batch.actions), target)
+        q = self.q_value(self.q_net, batch.obs, batch.actions)
+        loss = 0.5 * F.mse_loss(q, target)
         descend(self.q_optimizer, loss)
+        self.note(q_mean=q)
         return loss.item()
 
     def update_sampler(self, obs: torch.Tensor) -> float:

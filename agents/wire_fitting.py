@@ -98,6 +98,7 @@ class WireFitting(Agent):
     key = "wire_fitting"
     name = "Wire-fitting"
     Params = WireFittingParams
+    diagnostic_names = ("q_loss", "q_mean")
 
     @classmethod
     def env_defaults(cls, env: str) -> dict:
@@ -122,7 +123,9 @@ class WireFitting(Agent):
     def update(self, batch: Batch) -> float:
         with torch.no_grad():
             target = batch.rewards + self.params.gamma * batch.not_done * next_state_values(batch, self.target.max_q)
-        loss = F.mse_loss(self.net(batch.obs, batch.actions), target)
+        q = self.net(batch.obs, batch.actions)
+        loss = F.mse_loss(q, target)
         descend(self.optimizer, loss)
         soft_update(self.target, self.net, self.params.tau)
+        self.note(q_loss=loss, q_mean=q)
         return loss.item()

@@ -24,6 +24,9 @@ def create(
     grid_stride: Annotated[Optional[int], typer.Option(
         "--grid-stride", metavar="K", help="keep every K-th value of each swept list (2: the powers of ten of a 1-5 grid)")] = None,
     name: Annotated[Optional[str], typer.Option("--name", help="sweep name in the database (default: the file's name)")] = None,
+    diagnostics_every: Annotated[Optional[int], typer.Option(
+        "--diagnostics-every", metavar="N",
+        help="record every run's training diagnostics (losses, mean Q, ...) every N steps (new configs)")] = None,
     dry_run: Annotated[bool, typer.Option("--dry-run", help="show what would be created and what it would cost; write nothing")] = False,
     estimate: EstimateOption = True,
     procs: ProcsOption = 2,
@@ -44,7 +47,7 @@ def create(
 
     with user_errors():
         plan = sweeps.plan_sweep(sweeps.load_sweep(source), runs=runs, train_steps=train_steps,
-                                 grid_stride=grid_stride, name=name)
+                                 grid_stride=grid_stride, name=name, diagnostics_every=diagnostics_every)
         groups = plan.groups()
         if dry_run:
             cost = _estimates([plan])[0] if estimate else None

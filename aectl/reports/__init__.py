@@ -9,7 +9,8 @@
     figures      sensitivity and learning-curve figures (matplotlib, no display needed)
     thesis       the study's best-setting tables (shipped as data) beside ours
     catalogue    the study's figures as data, and drawing one from the database
-    export       runs, evaluations and episodes as flat tables (CSV, Parquet, aectl.api)
+    export       runs, evaluations, episodes and diagnostics as flat tables (CSV, Parquet, aectl.api)
+    tensorboard  the same runs as TensorBoard event files (tfevents: the file format itself)
 
 ``docs/reports.md`` states the definitions; the command line lives in ``aectl/commands/reports.py``.
 """

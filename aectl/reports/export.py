@@ -7,6 +7,8 @@
     evaluations  one row per evaluation point: job_id, config_id, seed, idx, step, mean, std
     episodes     one row per training episode, unpacked from the results' packed arrays:
                  job_id, config_id, seed, episode, return, length
+    diagnostics  one row per training diagnostic of the runs that recorded them (protocol
+                 diagnostics_every): job_id, config_id, seed, step, name, value
 
 A run shared by two sweeps (or two labels) is one job: it has one row in ``runs`` per membership
 and its evaluations and episodes appear once. Everything is read through a read-only connection,
@@ -25,15 +27,16 @@ import pandas as pd
 from sqlalchemy import and_, select
 from sqlalchemy.engine import Engine
 
-from aectl.db import Config, Evaluation, Job, Result, Sweep, SweepMember, unpack
+from aectl.db import Config, Diagnostic, Evaluation, Job, Result, Sweep, SweepMember, has_table, unpack
 from aectl.reports.data import ReportError, Selection, _filters
 
 EXPORT_FORMATS = ("csv", "parquet")
-TABLES = ("runs", "evaluations", "episodes")
+TABLES = ("runs", "evaluations", "episodes", "diagnostics")
 RUN_COLUMNS = ["sweep", "env", "label", "agent", "config_id", "seed", "job_id", "score", "last_half", "final",
                "diverged", "num_evals", "steps", "wall_time", "steps_per_s", "finished_at", "worker"]
 EVALUATION_COLUMNS = ["job_id", "config_id", "seed", "idx", "step", "mean", "std"]
 EPISODE_COLUMNS = ["job_id", "config_id", "seed", "episode", "return", "length"]
+DIAGNOSTIC_COLUMNS = ["job_id", "config_id", "seed", "step", "name", "value"]
 JOB_CHUNK = 500            # job ids per query (SQLite's bound-parameter limit, with room to spare)
 
 
@@ -133,17 +136,35 @@ def _check_selection(conn, selection: Selection) -> None:
 # -- evaluations and episodes, in chunks -----------------------------------------------------------
 def iter_evaluations(engine: Engine, runs: pd.DataFrame, chunk: int = JOB_CHUNK) -> Iterator[pd.DataFrame]:
     """The evaluation points of the runs' jobs (each job once), a DataFrame per chunk of jobs."""
+    yield from _iter_rows(engine, runs, chunk, (Evaluation.job_id, Evaluation.idx, Evaluation.step,
+                                                Evaluation.mean, Evaluation.std),
+                          (Evaluation.job_id, Evaluation.idx), EVALUATION_COLUMNS,
+                          {"idx": "int64", "step": "int64", "mean": float, "std": float})
+
+
+def iter_diagnostics(engine: Engine, runs: pd.DataFrame, chunk: int = JOB_CHUNK) -> Iterator[pd.DataFrame]:
+    """The training diagnostics of the runs' jobs (none for a run that recorded none, and none at
+    all in a database made before the table existed), a DataFrame per chunk of jobs."""
+    with engine.connect() as conn:
+        recorded = has_table(conn, Diagnostic)
+    yield from _iter_rows(engine, runs if recorded else runs.iloc[:0], chunk,
+                          (Diagnostic.job_id, Diagnostic.step, Diagnostic.name, Diagnostic.value),
+                          (Diagnostic.job_id, Diagnostic.step, Diagnostic.name), DIAGNOSTIC_COLUMNS,
+                          {"step": "int64", "name": object, "value": float})
+
+
+def _iter_rows(engine: Engine, runs: pd.DataFrame, chunk: int, columns: tuple, order: tuple,
+               out_columns: list[str], types: dict) -> Iterator[pd.DataFrame]:
+    """The rows of one per-job table (``columns``, job_id first) for the runs' jobs, each job once,
+    in ``order``: a DataFrame per chunk of jobs (at least one, if empty)."""
     jobs = _jobs(runs)
     with engine.connect() as conn:
-        for start in range(0, len(jobs), chunk):
+        for start in range(0, max(len(jobs), 1), chunk):
             part = jobs.iloc[start:start + chunk]
-            rows = conn.execute(select(Evaluation.job_id, Evaluation.idx, Evaluation.step, Evaluation.mean,
-                                       Evaluation.std)
-                                .where(Evaluation.job_id.in_(part.index.tolist()))
-                                .order_by(Evaluation.job_id, Evaluation.idx)).all()
-            frame = pd.DataFrame(rows, columns=["job_id", "idx", "step", "mean", "std"])
-            yield _with_job_keys(frame, part, EVALUATION_COLUMNS, {"idx": "int64", "step": "int64",
-                                                                  "mean": float, "std": float})
+            rows = conn.execute(select(*columns).where(columns[0].in_(part.index.tolist()))
+                                .order_by(*order)).all() if len(part) else []
+            frame = pd.DataFrame(rows, columns=[column.key for column in columns])
+            yield _with_job_keys(frame, part, out_columns, types)
 
 
 def iter_episodes(engine: Engine, runs: pd.DataFrame, chunk: int = JOB_CHUNK) -> Iterator[pd.DataFrame]:
@@ -209,15 +230,16 @@ def export(engine: Engine, out_dir: str | os.PathLike, fmt: str = "csv", selecti
     out.mkdir(parents=True, exist_ok=True)
     written = {}
     for table in tables:
-        chunks: Iterable[pd.DataFrame] = (
-            [runs] if table == "runs" else iter_evaluations(engine, runs) if table == "evaluations"
-            else iter_episodes(engine, runs))
+        chunks: Iterable[pd.DataFrame] = [runs] if table == "runs" else TABLE_READERS[table](engine, runs)
         path = out / f"{table}.{fmt}"
         rows = _write_chunks(chunks, path, fmt)
         written[table] = (path, rows)
         if on_table:
             on_table(table, path, rows)
     return written
+
+
+TABLE_READERS = {"evaluations": iter_evaluations, "episodes": iter_episodes, "diagnostics": iter_diagnostics}
 
 
 def _write_chunks(chunks: Iterable[pd.DataFrame], path: Path, fmt: str) -> int:
