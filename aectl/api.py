@@ -5,6 +5,7 @@
     runs = ae.runs("sqlite:///aectl.db", sweep="bimodal-ae")      # one row per finished run
     curves = ae.curves(db, sweep="bimodal-ae", label="Actor-Expert")
     episodes = ae.episodes(db, sweep="bimodal-ae")
+    diagnostics = ae.diagnostics(db, sweep="ae-debug")            # runs that recorded them
     best = ae.best_settings(db, sweep="bimodal-ae")                # Appendix A's rows
     sens = ae.sensitivity(db, "expert_lr", sweep="bimodal-ae")
 
@@ -26,8 +27,8 @@ from aectl.reports import export as _export
 from aectl.reports.data import ReportError, Selection, load_study, open_database, reading
 from aectl.reports.curves import moving_average
 
-__all__ = ["ReportError", "best_settings", "connect", "curves", "episodes", "runs", "sensitivity",
-           "setting_scores"]
+__all__ = ["ReportError", "best_settings", "connect", "curves", "diagnostics", "episodes", "runs",
+           "sensitivity", "setting_scores"]
 
 def connect(db: str | None = None) -> Engine:
     """A read-only engine on an aectl database (reuse it across calls to skip reconnecting)."""
@@ -82,10 +83,22 @@ def curves(db=None, sweep: str | None = None, env: str | None = None, label=None
 
 def episodes(db=None, sweep: str | None = None, env: str | None = None, label=None) -> pd.DataFrame:
     """Every training episode (return, length) of the selected runs, with the run's keys."""
+    return _with_run_keys(db, _selection(sweep, env, label), _export.iter_episodes, _export.EPISODE_COLUMNS)
+
+
+def diagnostics(db=None, sweep: str | None = None, env: str | None = None, label=None) -> pd.DataFrame:
+    """Every training diagnostic (step, name, value) of the selected runs that recorded them
+    (protocol diagnostics_every), with the run's keys; pivot on ``name`` for one column each."""
+    return _with_run_keys(db, _selection(sweep, env, label), _export.iter_diagnostics,
+                          _export.DIAGNOSTIC_COLUMNS)
+
+
+def _with_run_keys(db, selection: Selection, reader, columns: list[str]) -> pd.DataFrame:
+    """The rows ``reader`` (one of aectl.reports.export's per-job tables) gives for the selected
+    runs, each with its run's sweep, env, label and agent."""
     with _engine(db) as engine:
-        found = _export.runs_frame(engine, _selection(sweep, env, label))
-        rows = pd.concat(list(_export.iter_episodes(engine, found)) or [pd.DataFrame(
-            columns=_export.EPISODE_COLUMNS)], ignore_index=True)
+        found = _export.runs_frame(engine, selection)
+        rows = pd.concat(list(reader(engine, found)) or [pd.DataFrame(columns=columns)], ignore_index=True)
     keys = found[["sweep", "env", "label", "agent", "job_id"]]
     return keys.merge(rows, on="job_id", how="inner").reset_index(drop=True)
 

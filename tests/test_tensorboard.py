@@ -206,6 +206,19 @@ def test_the_diagnostics_table_round_trips(finished, tmp_path):
     assert all(seeds[row.job_id] == (row.config_id, row.seed) for row in table.itertuples())
 
 
+def test_the_python_api_gives_the_diagnostics_with_each_runs_keys(finished):
+    import aectl.api as ae
+
+    _, url = finished
+    frame = ae.diagnostics(url, label=["DDPG (OU)", "NAF"])
+    _, diagnostics, _, _ = database_rows(url)
+    ddpg_jobs = set(frame["job_id"])
+    assert len(ddpg_jobs) == 2 and set(frame["label"]) == {"DDPG (OU)"}      # NAF recorded none
+    assert set(frame["agent"]) == {"ddpg"} and set(frame["name"]) == {"q_loss", "actor_loss", "q_mean"}
+    assert sorted(map(tuple, frame[["job_id", "step", "name", "value"]].itertuples(index=False))) == \
+           sorted(row for row in diagnostics if row[0] in ddpg_jobs)
+
+
 def test_a_database_from_before_the_diagnostics_table_still_exports(finished, tmp_path):
     _, url = finished
     old = tmp_path / "old.db"
