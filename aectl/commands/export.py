@@ -13,7 +13,7 @@ from aectl.commands.common import DbOption, UserError, user_errors
 
 def export_command(
     out: Annotated[Optional[str], typer.Argument(
-        metavar="[DIR]", help="Directory to write runs, evaluations, episodes and diagnostics into.")] = None,
+        metavar="DIR", help="Directory to write runs, evaluations, episodes and diagnostics into.")] = None,
     db: DbOption = None,
     sweep: Annotated[Optional[str], typer.Option("--sweep", help="Only this sweep (default: every sweep).")] = None,
     env: Annotated[Optional[str], typer.Option("--env", help="Only this environment.")] = None,
