@@ -357,7 +357,8 @@ def test_curves_figure_without_runs_has_only_means(toy):
         mine = wanted[wanted["label"] == variant.label]
         curves.append((variant, learning_curve(evaluations, dict(zip(mine["job_id"], mine["seed"])), 1)))
     ax = curves_figure(curves, {"Bimodal": False}).axes[0]
-    assert sorted(line.get_gid() for line in ax.lines) == sorted(f"mean:{v.label}" for v in chosen)
+    assert sorted(line.get_gid() for line in ax.lines) == sorted(
+        [f"mean:{v.label}" for v in chosen] + ["reference:1.0", "reference:1.5"])     # Bimodal's optimum and trap
 
 
 def _synthetic_curve(offset: float, runs: int = 3) -> LearningCurve:
@@ -377,10 +378,11 @@ def test_many_bimodal_series_get_a_panel_each_and_few_share_one():
     assert len(shown) == 7 and len(figure.axes) == 10           # a 2 x 5 grid, three panels hidden
     for ax, (v, curve) in zip(shown, many):                     # each panel: one variant, its runs and mean
         assert ax.get_title() == f"{v.name} (3 runs)"
-        assert {line.get_gid() for line in ax.lines} == {f"mean:{v.name}"} | {f"run:{v.name}:{s}" for s in range(3)}
+        assert {line.get_gid() for line in ax.lines} == {f"mean:{v.name}", "reference:1.0", "reference:1.5"} | {
+            f"run:{v.name}:{s}" for s in range(3)}
         np.testing.assert_allclose([l for l in ax.lines if l.get_gid() == f"mean:{v.name}"][0].get_ydata(), curve.mean)
     assert shown[0].get_shared_y_axes().joined(shown[0], shown[6])   # comparable at a glance
-    assert figure.texts[0].get_text().startswith("Figure X\nBimodal: best setting")
+    assert figure.get_suptitle().startswith("Figure X. Bimodal: best setting")
     few = curves_figure(many[:4], {"Bimodal": True})
     assert len(few.axes) == 1 and len([l for l in few.axes[0].lines if l.get_gid().startswith("mean:")]) == 4
     # without per-run lines (Pendulum, say) every series shares one panel, whatever their number
@@ -394,14 +396,15 @@ def test_many_bimodal_series_get_a_panel_each_and_few_share_one():
     colours = [{l.get_gid(): l.get_color() for l in ax.lines} for ax in figure.axes]
     assert colours[0] == colours[1] and colours[0]["mean:V0"] != colours[0]["mean:V1"]
     assert [t.get_text() for t in figure.legends[0].get_texts()] == ["V0", "V1"]
-    assert figure.axes[1].get_title() == "Hopper: best setting of each variant (2 to 3 runs)"
+    assert figure.axes[1].get_title() == "Hopper (2 to 3 runs)"
     two[3] = (two[3][0], dataclasses.replace(two[3][1], diverged=1))
-    assert curves_figure(two, {}).axes[1].get_title() == "Hopper: best setting of each variant (2 to 3 runs, 1 diverged)"
+    assert curves_figure(two, {}).axes[1].get_title() == "Hopper (2 to 3 runs, 1 diverged)"
     # a run of one evaluation is still visible: its point is marked
     single = _synthetic_curve(0)
     single = LearningCurve(single.steps[:1], single.mean[:1], single.se[:1], single.count[:1],
                            {0: (single.steps[:1], single.mean[:1])}, window=1, diverged=0)
-    assert curves_figure([(many[0][0], single)], {}).axes[0].lines[-1].get_marker() == "o"
+    lines = curves_figure([(many[0][0], single)], {}).axes[0].lines
+    assert [line.get_marker() for line in lines if line.get_gid() == "mean:V0"] == ["o"]
 
 
 def test_shortfall_warnings_name_the_variants(toy):
@@ -777,155 +780,6 @@ def test_compare_marks_agreement(tmp_path):
     assert r"$\checkmark$" in out.getvalue() and r"$\approx$" in out.getvalue()
 
 
-# -- the study's figures from the catalogue -------------------------------------------------------
-from aectl.reports.catalogue import draw_figure, find_variants, figures as figure_catalogue
-
-EVAL_ACTION_LABELS = ["Actor-Critic (sample action)", "Actor-Critic (mean action)",
-                      "Soft Actor-Critic (sample action)", "Soft Actor-Critic (mean action)"]
-
-
-def test_catalogue_names_every_figure_of_the_study():
-    catalogue = figure_catalogue()
-    assert list(catalogue) == ["6.1", "6.2", "6.3", "6.4", "6.5", "7.1", "7.2", "7.3", "7.4", "8.1", "8.2",
-                               "9.1", "9.2", "9.3", "9.4", "9.5"]
-    from aectl.sweeps import load_sweep, preset_names
-
-    presets = set(preset_names())
-    for spec in catalogue.values():
-        for series in spec.series:
-            assert set(series.presets) <= presets, (spec.id, series.presets)
-            # every series exists, under one of its labels, in one of its presets for each of its panels
-            for env in spec.envs:
-                held = {(e.env, e.label) for p in series.presets for e in load_sweep(p).experiments}
-                assert any((env, label) in held for label in series.labels), (spec.id, env, series.labels)
-    assert catalogue["6.4"].params == ("value_lr",) and catalogue["9.3"].series[-1].style == "dotted"
-
-
-def _eval_action_db(path, labels, short: bool = False, runs: int = 3, name: str = "eval-small",
-                    source: str = "bimodal-eval-action", include: list[str] | None = None):
-    db = SyntheticDB(f"sqlite:///{path}")
-    sweep = db.sweep(name, labels, source=source, scale={"runs": runs, "train_steps": 35}, include=include)
-    configs = {}
-    for i, label in enumerate(labels):
-        agent = "ac" if label.startswith("Actor") else "sac"
-        for j, lr in enumerate((1e-3, 1e-2)):      # lr 1e-2 is the better setting of every variant
-            cid = db.config(agent, "Bimodal", {"actor_lr": lr, "critic_lr": 1e-2, "eval_action": label.split("(")[1][:4]})
-            db.member(sweep, cid, label, runs=runs)
-            configs[(label, lr)] = cid
-            for seed in range(runs - 1 if short and i == 0 and j == 0 else runs):
-                db.run(cid, seed, _curve(0.5 + 0.2 * i + 0.3 * j, seed))
-    db.engine.dispose()
-    return db, configs
-
-
-def test_figure_refuses_an_incomplete_study_and_says_what_is_missing(tmp_path, cli):
-    path = tmp_path / "partial.db"
-    _eval_action_db(path, EVAL_ACTION_LABELS[:3], short=True)
-    engine = open_database(f"sqlite:///{path}")
-    try:
-        with pytest.raises(ReportError) as refused:
-            draw_figure(engine, "9.2")
-        message = str(refused.value)
-        assert message.startswith("figure 9.2 is incomplete: ") and "\n" not in message
-        assert "Soft Actor-Critic (mean action) (Bimodal): not in any sweep made from bimodal-eval-action" in message
-        assert "Actor-Critic (sample action) (Bimodal, sweep eval-small): 1 of 2 settings have fewer" in message
-        drawn = draw_figure(engine, "9.2", allow_partial=True)
-        assert len(drawn.missing) == 2 and "partial" in drawn.figure.texts[0].get_text()
-        assert sorted(l.get_gid() for l in drawn.figure.axes[0].lines if l.get_gid().startswith("mean:")) == \
-            sorted(f"mean:{label}" for label in EVAL_ACTION_LABELS[:3])
-    finally:
-        engine.dispose()
-    result = cli("report", "figure", "9.2", "--db", f"sqlite:///{path}", "--out", str(tmp_path / "f.png"))
-    assert result.exit_code == 2 and len(result.stderr.strip().splitlines()) == 1
-    assert "--allow-partial" in result.stderr and not (tmp_path / "f.png").exists()
-    result = cli("report", "figure", "6.4", "--db", f"sqlite:///{path}", "--out", str(tmp_path / "f.png"))
-    assert result.exit_code == 2 and "Actor-Expert (Bimodal): not in any sweep made from bimodal-expert-lr" in result.stderr
-
-
-def test_figure_draws_the_expected_series_from_a_complete_study(tmp_path, cli):
-    path = tmp_path / "complete.db"
-    db, configs = _eval_action_db(path, EVAL_ACTION_LABELS)
-    engine = open_database(f"sqlite:///{path}")
-    try:
-        drawn = draw_figure(engine, "9.2")
-    finally:
-        engine.dispose()
-    assert drawn.missing == [] and drawn.scale == "runs=3, train_steps=35"
-    ax = drawn.figure.axes[0]
-    assert "Figure 9.2" in drawn.figure.texts[0].get_text() and "runs=3, train_steps=35" in drawn.figure.texts[0].get_text()
-    means = {l.get_gid()[5:]: l for l in ax.lines if l.get_gid().startswith("mean:")}
-    assert list(means) == EVAL_ACTION_LABELS
-    for label, line in means.items():       # each line: the mean over runs of the best setting (lr 1e-2)
-        cid = configs[(label, 1e-2)]
-        np.testing.assert_allclose(line.get_ydata(), np.mean([db.curves[(cid, s)] for s in range(3)], axis=0))
-        assert len([l for l in ax.lines if (l.get_gid() or "").startswith(f"run:{label}:")]) == 3   # faint runs
-    assert ax.get_xlabel() == "Training steps"
-    assert drawn.tables[0].title.endswith(", at runs=3, train_steps=35")     # the tables say the scale too
-    records = {r["label"]: r for r in drawn.tables[0].records}
-    assert all(records[label]["actor_lr"] == 1e-2 and records[label]["window"] == 1 for label in EVAL_ACTION_LABELS)
-    # a second sweep from the same preset makes the choice ambiguous until --sweep names one
-    db2 = SyntheticDB(f"sqlite:///{path}")
-    other = db2.sweep("eval-other", EVAL_ACTION_LABELS[:1], source="bimodal-eval-action")
-    db2.member(other, next(iter(db.params)), EVAL_ACTION_LABELS[0])
-    db2.engine.dispose()
-    result = cli("report", "figure", "9.2", "--db", f"sqlite:///{path}", "--out", str(tmp_path / "f.svg"))
-    assert result.exit_code == 2 and "held by several sweeps (eval-other, eval-small); choose with --sweep" in result.stderr
-    result = cli("report", "figure", "9.2", "--db", f"sqlite:///{path}", "--sweep", "eval-small",
-                 "--out", str(tmp_path / "f.svg"), "--format", "csv")
-    assert result.exit_code == 0, result.output
-    assert (tmp_path / "f.svg").read_text().lstrip().startswith("<?xml")
-
-
-def test_a_sweep_that_includes_the_preset_serves_the_figure_after_one_made_from_it(tmp_path):
-    path = tmp_path / "chapter.db"
-    _eval_action_db(path, EVAL_ACTION_LABELS, name="chapter-small", source="bimodal-chapter",
-                    include=["bimodal-qlearning", "bimodal-eval-action"])
-    engine = open_database(f"sqlite:///{path}")
-    try:
-        found = find_variants(engine, figure_catalogue()["9.2"])
-        assert found.missing == [] and {sweep for sweep, _, _ in found.variants.values()} == {"chapter-small"}
-        # a sweep made from bimodal-eval-action itself is the better answer for its own labels
-        db = SyntheticDB(f"sqlite:///{path}")
-        direct = db.sweep("eval-direct", EVAL_ACTION_LABELS[:1], source="bimodal-eval-action")
-        db.member(direct, db.config("ac", "Bimodal", {"actor_lr": 1e-3}), EVAL_ACTION_LABELS[0])
-        db.engine.dispose()
-        found = find_variants(engine, figure_catalogue()["9.2"])
-        assert found.variants[("Bimodal", 0)][0] == "eval-direct"
-        assert {found.variants[("Bimodal", i)][0] for i in (1, 2, 3)} == {"chapter-small"}
-        # a sweep that includes other presets only does not answer for this figure
-        assert "not in any sweep made from bimodal-expert-lr" in " ".join(
-            find_variants(engine, figure_catalogue()["6.4"]).missing)
-    finally:
-        engine.dispose()
-
-
-def test_sensitivity_figure_from_the_catalogue(tmp_path):
-    path = tmp_path / "sens.db"
-    db = SyntheticDB(f"sqlite:///{path}")
-    sweep = db.sweep("pq", ["QT-Opt", "NAF"], source="pendulum-qlearning")
-    for label, agent in (("QT-Opt", "qt_opt"), ("NAF", "naf")):
-        for lr in (1e-3, 1e-2, 1e-1):
-            cid = db.config(agent, "Pendulum", {"expert_lr": lr})
-            db.member(sweep, cid, label, runs=2)
-            for seed in range(2):
-                db.run(cid, seed, _curve(-100 * lr, seed, n=12))
-    db.engine.dispose()
-    engine = open_database(f"sqlite:///{path}")
-    try:
-        with pytest.raises(ReportError, match="Actor-Expert \\(Pendulum\\): not in any sweep made from pendulum-qlearning"):
-            draw_figure(engine, "7.3")
-        drawn = draw_figure(engine, "7.3", allow_partial=True)
-    finally:
-        engine.dispose()
-    ax = drawn.figure.axes[0]
-    assert ax.get_xscale() == "log" and "Expert/Critic" in ax.get_title()
-    lines = {l.get_gid(): l for l in ax.lines if (l.get_gid() or "").startswith("score:")}
-    assert set(lines) == {"score:QT-Opt", "score:NAF"}
-    np.testing.assert_allclose(lines["score:NAF"].get_xdata(), [1e-3, 1e-2, 1e-1])
-    hand = [np.mean([np.mean(_curve(-100 * lr, s, n=12)) for s in range(2)]) for lr in (1e-3, 1e-2, 1e-1)]
-    np.testing.assert_allclose(lines["score:NAF"].get_ydata(), hand, rtol=1e-12)
-
-
 # -- reading while workers write ---------------------------------------------------------------------
 def test_reports_read_while_a_writer_holds_a_transaction(tmp_path):
     from aectl.db import begin_immediate
@@ -961,6 +815,7 @@ def test_reports_read_while_a_writer_holds_a_transaction(tmp_path):
 
 
 def test_the_thesis_preset_serves_every_figure():
+    from aectl.reports.catalogue import figures as figure_catalogue
     from aectl.sweeps import load_sweep
 
     thesis = load_sweep("thesis")

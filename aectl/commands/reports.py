@@ -22,7 +22,8 @@ report_app = typer.Typer(
     no_args_is_help=True,
 )
 
-SweepOption = Annotated[Optional[str], typer.Option("--sweep", help="Only this sweep (default: every sweep).")]
+SweepOption = Annotated[Optional[list[str]], typer.Option(
+    "--sweep", help="Only this sweep; repeat for several (default: every sweep).")]
 EnvOption = Annotated[Optional[str], typer.Option("--env", help="Only this environment, e.g. Bimodal.")]
 LabelOption = Annotated[Optional[list[str]], typer.Option(
     "--label", help="Only variants with this label; repeat for several.")]
@@ -64,17 +65,25 @@ def _load(engine, sweep, env, labels):
 
     Warnings are returned, not printed, so that a command that then fails prints one line only.
     """
+    import pandas as pd
+
     from aectl.reports import Selection, load_study
     from aectl.reports.selection import setting_scores, shortfalls, variants
 
-    study = load_study(engine, Selection(sweep, env, tuple(labels or ())))
+    study = load_study(engine, Selection(tuple(sweep or ()), env, tuple(labels or ())))
     chosen = variants(study)
     scores = setting_scores(study)
-    warnings = shortfalls(scores, {v.key: v.name for v in chosen})
     scored = set(map(tuple, scores.loc[scores["runs"] > 0, ["sweep", "env", "label"]].to_numpy()))
-    warnings += [f"{v.name} ({v.env}, sweep {v.sweep}) has no finished runs yet; left out"
-                 for v in chosen if v.key not in scored]
-    return study, [v for v in chosen if v.key in scored], scores, warnings
+    drawn = [v for v in chosen if v.key in scored]
+    # One line per variant with missing runs, and one for all the variants left out entirely (a
+    # variant without a finished run is not also reported as short of runs).
+    drawn_rows = pd.MultiIndex.from_frame(scores[["sweep", "env", "label"]]).isin([v.key for v in drawn])
+    warnings = shortfalls(scores[drawn_rows], {v.key: v.name for v in drawn})
+    empty = [f"{v.name} ({v.env}, sweep {v.sweep})" for v in chosen if v.key not in scored]
+    if empty:
+        warnings.append(f"{empty[0]} has no finished runs yet; left out" if len(empty) == 1 else
+                        f"{len(empty)} variants have no finished runs yet; left out: {', '.join(empty)}")
+    return study, drawn, scores, warnings
 
 
 def _warn(messages: list[str]) -> None:
@@ -119,7 +128,8 @@ def sensitivity_command(
         chosen = [v for v in chosen if v.key in drawn]
         scale = study.scale_of(chosen)
         tables.render(tables.sensitivity_tables(sens, chosen, interval, reduce, scale), fmt, sys.stdout)
-        figures.save_figure(figures.sensitivity_figure(sens, chosen, title=f"Sensitivity, at {scale}"), path)
+        figure = figures.sensitivity_figure(sens, chosen, title=f"Sensitivity, at {scale}", interval=interval)
+        figures.save_figure(figure, path)
         print(f"wrote {path}", file=sys.stderr)
 
 
@@ -174,7 +184,7 @@ def curves_command(
             if len(curve.steps) == 0:
                 _warn([f"{variant.name} ({variant.env}): fewer evaluations than the smoothing window "
                        f"{window}; nothing to draw"])
-            drawn.append((variant, row, window))
+            drawn.append((variant, row, curve.window))      # the window used: a short run shrinks it
             curves.append((variant, curve))
         per_run = {e: runs if runs is not None else default_per_run_lines(e) for e in {v.env for v in chosen}}
         tables.render([tables.curves_table(study, drawn)], fmt, sys.stdout)
@@ -239,8 +249,8 @@ def figure_command(
         metavar="ID", help="The study's figure number, e.g. 6.1 or 7.4 (omit to list them).")] = None,
     db: DbOption = None,
     sweep: Annotated[Optional[list[str]], typer.Option(
-        "--sweep", help="Take the series only from these sweeps (repeat); default: the sweeps made from "
-                        "the figure's presets.")] = None,
+        "--sweep", help="Take the series only from these sweeps (repeat); default: any sweep that holds "
+                        "them (the same agent, environment and settings as the figure's presets).")] = None,
     allow_partial: Annotated[bool, typer.Option(
         "--allow-partial", help="Draw what exists when series, settings or runs are missing (with a warning).")] = False,
     out: Annotated[Optional[str], typer.Option("--out", help="Figure file: .png, .pdf or .svg "
@@ -253,7 +263,7 @@ def figure_command(
 ) -> None:
     """Draw one of the study's figures (6.1 to 9.5) from the runs in the database.
 
-    The same panels, series, smoothing and axes as the study's figure, at whatever scale its sweeps were run (the title says which). A figure with a missing series, setting or run is refused with one line saying what is missing, unless --allow-partial.
+    The same panels, series, smoothing and axes as the study's figure, at whatever scale its sweeps were run (the title says which). Each series comes from any sweep that holds its configurations (same agent, environment and settings), whatever the sweep was made from. A figure with a missing series, setting or run is refused with a line saying what is missing and the command that creates it, unless --allow-partial draws what exists.
 
     Example: aectl report figure 6.4 --out figure-6.4.pdf
     """
@@ -273,8 +283,8 @@ def figure_command(
         with reading(db) as engine:
             drawn = draw_figure(engine, figure_id, sweeps=tuple(sweep or ()), allow_partial=allow_partial,
                                 interval=interval, reduce=reduce)
-        if drawn.missing:
-            _warn([f"figure {figure_id} is partial: {'; '.join(drawn.missing)}"])
+        if drawn.gaps:
+            _warn([drawn.gaps.message(partial=True)])
         _warn(drawn.warnings)
         tables.render(drawn.tables, fmt, sys.stdout)
         figures.save_figure(drawn.figure, path)

@@ -1,35 +1,33 @@
 """The study's figures as data (``aectl/data/figures.toml``) and how to draw one from the database.
 
     figures()            every figure of the catalogue, checked once
-    find_variants(...)   which sweep holds each series of a figure, in each of its panels
-    draw_figure(...)     the figure, the tables of what it drew, and what is missing
+    draw_figure(...)     the figure, the tables of what it drew, and what is missing (Gaps)
 
-A series is looked for in the sweeps made from its presets (the sweep's recorded source, so a sweep
-created under another ``--name`` or at a reduced scale is found), in a sweep named like one of its
-presets, or, failing those, in a sweep whose preset includes one of them (``thesis``, the whole
-study, or ``bimodal-chapter``). ``--sweep`` restricts the search
-to the sweeps named. When several sweeps are equally good candidates the figure refuses to guess.
+Which sweep serves each series is ``matching.match_series``: by config identity, so any sweep
+that runs a series' experiment serves it, whatever it was made from; ``--sweep`` restricts the
+search to the sweeps named.
 
-A figure is complete when every series has a variant in every panel and every setting of those
-variants has all the runs its sweep asks for. An incomplete figure is refused with one line saying
-what is missing, unless the caller allows a partial one (then the same line is a warning).
+A figure is complete when every series is held, whole, in every panel and every setting has all
+the runs its sweep asks for. An incomplete figure is refused with a line saying what is missing
+and one line per remedy (the ``aectl sweep create`` that makes the missing series, the series
+with unfinished runs), unless the caller allows a partial one (then the same lines are a warning).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import functools
+import json
 import tomllib
 from pathlib import Path
 from typing import Any
 
 import pandas as pd
-from sqlalchemy import select
 from sqlalchemy.engine import Engine
 
-from aectl.db import Config, Sweep, SweepMember
-from aectl.reports.data import (VARIANT_KEYS, ReportError, Selection, Study, describe_scale, json_object, load_curves,
+from aectl.reports.data import (SETTING_KEYS, VARIANT_KEYS, ReportError, Selection, Study, describe_scale, load_curves,
                                 load_study)
+from aectl.reports.matching import create_command, definitions, match_series
 from aectl.reports.uncertainty import Interval
 
 CATALOGUE_FILE = Path(__file__).resolve().parent.parent / "data" / "figures.toml"
@@ -42,7 +40,7 @@ class Series:
     labels: tuple[str, ...]        # alternatives: the first one found is drawn
     name: str                      # what the legend says
     presets: tuple[str, ...]
-    style: str = "solid"
+    style: str | None = None       # a line style the catalogue fixes; else styling.series_looks decides
 
 
 @dataclasses.dataclass(frozen=True)
@@ -77,8 +75,8 @@ def figures() -> dict[str, FigureSpec]:
         series = []
         for i, entry in enumerate(raw.get("series", [])):
             labels = entry["label"] if isinstance(entry["label"], list) else [entry["label"]]
-            style = entry.get("style", "solid")
-            if style not in STYLES:
+            style = entry.get("style")
+            if style is not None and style not in STYLES:
                 raise CatalogueError(f"{where}.series[{i}].style must be one of {', '.join(STYLES)}")
             series.append(Series(tuple(labels), entry.get("name", labels[0]),
                                  tuple(entry.get("presets", presets)), style))
@@ -99,82 +97,60 @@ def get_figure(figure_id: str) -> FigureSpec:
     return catalogue[figure_id]
 
 
-# -- finding the series in the database -----------------------------------------------------------
+# -- what a figure lacks ---------------------------------------------------------------------------
 @dataclasses.dataclass
-class Found:
-    """Where each (panel env, series) lives, and what could not be found."""
+class Gaps:
+    """What a figure lacks, grouped by what a person does about it.
 
-    variants: dict[tuple[str, int], tuple[str, str, str]]   # (env, series index) -> (sweep, env, label)
-    missing: list[str]
-    scales: dict[str, dict]                                  # sweep -> scale
+    absent      (env, series name, preset): no sweep holds any of the series' settings; the
+                preset's ``aectl sweep create`` makes them
+    thin        a series held with only some of its settings (the same command adds the rest)
+    unfinished  a series whose settings have fewer finished runs than asked for (``aectl worker``)
+    ambiguous   a series two sweeps at different scales serve equally well (``--sweep``)
+    """
 
+    figure: str
+    series: int                                   # (panel, series) pairs the figure draws
+    absent: list[tuple[str, str, str]] = dataclasses.field(default_factory=list)
+    thin: list[tuple[str, str]] = dataclasses.field(default_factory=list)        # (message, preset)
+    unfinished: list[str] = dataclasses.field(default_factory=list)
+    ambiguous: list[str] = dataclasses.field(default_factory=list)
+    scale: dict = dataclasses.field(default_factory=dict)                      # for the commands
+    taken: tuple[str, ...] = ()                                                # sweep names in use
 
-def find_variants(engine: Engine, figure: FigureSpec, sweeps: tuple[str, ...] = ()) -> Found:
-    with engine.connect() as conn:
-        sweep_rows = conn.execute(select(Sweep.name, Sweep.source, Sweep.scale, Sweep.spec)).all()
-        held = conn.execute(select(Sweep.name, Config.env, SweepMember.label).distinct()
-                            .select_from(SweepMember).join(Sweep, Sweep.id == SweepMember.sweep_id)
-                            .join(Config, Config.id == SweepMember.config_id)
-                            .where(SweepMember.label.in_([l for s in figure.series for l in s.labels]),
-                                   Config.env.in_(list(figure.envs)))).all()
-    known = {name for name, *_ in sweep_rows}
-    unknown = [name for name in sweeps if name not in known]
-    if unknown:
-        raise ReportError(f"no sweep named {', '.join(map(repr, unknown))}; known: {', '.join(sorted(known)) or 'none'}")
-    # A sweep answers for a preset it was made from or is named like, and, after those, for the
-    # presets it includes (a sweep made from `thesis` answers for every preset of the study).
-    origins = {name: ({src or "", name}, set(_included(spec))) for name, src, _, spec in sweep_rows}
-    scales = {name: json_object(scale) for name, _, scale, _ in sweep_rows}
-    holders: dict[tuple[str, str], list[str]] = {}
-    for name, env, label in held:
-        holders.setdefault((env, label), []).append(name)
+    def __bool__(self) -> bool:
+        return bool(self.absent or self.thin or self.unfinished or self.ambiguous)
 
-    variants, missing = {}, []
-    for env in figure.envs:
-        for index, series in enumerate(figure.series):
-            choice, problem = _choose(series, env, holders, origins, sweeps)
-            if choice is not None:
-                variants[(env, index)] = choice
-            else:
-                missing.append(problem)
-    return Found(variants, missing, scales)
+    def items(self) -> list[str]:
+        """Every gap as one phrase (the API's ``DrawnFigure.missing``)."""
+        return ([f"{name} ({env}): in no sweep" for env, name, _ in self.absent]
+                + [message for message, _ in self.thin] + self.unfinished + self.ambiguous)
 
+    def commands(self) -> list[str]:
+        presets = dict.fromkeys([p for _, _, p in self.absent] + [p for _, p in self.thin])
+        return [create_command(preset, self.scale, self.taken) for preset in presets]
 
-def _choose(series: Series, env: str, holders, origins, restrict) -> tuple[tuple | None, str]:
-    """The best candidate sweep for a series in one panel, or (None, why not)."""
-    ranked = []
-    for alternative, label in enumerate(series.labels):
-        for sweep in holders.get((env, label), []):
-            if restrict:
-                rank = 0 if sweep in restrict else None
-            else:
-                rank = _preset_rank(series.presets, *origins.get(sweep, (set(), set())))
-            if rank is not None:
-                ranked.append(((rank, alternative), sweep, label))
-    if not ranked:
-        where = f"the sweeps {', '.join(restrict)}" if restrict else \
-            f"any sweep made from {', '.join(series.presets) or 'its presets'}"
-        return None, f"{series.name} ({env}): not in {where}"
-    ranked.sort()
-    best = [r for r in ranked if r[0] == ranked[0][0]]
-    if len({sweep for _, sweep, _ in best}) > 1:
-        return None, (f"{series.name} ({env}): held by several sweeps ({', '.join(sorted(s for _, s, _ in best))}); "
-                      "choose with --sweep")
-    _, sweep, label = best[0]
-    return (sweep, env, label), ""
-
-
-def _preset_rank(presets: tuple[str, ...], made_from: set[str], includes: set[str]) -> int | None:
-    """How well a sweep answers for a series' presets (lower is better), None when it does not."""
-    ranks = [i for i, preset in enumerate(presets) if preset in made_from] + \
-            [len(presets) + i for i, preset in enumerate(presets) if preset in includes]
-    return min(ranks, default=None)
-
-
-def _included(spec_text: str | None) -> list[str]:
-    """The presets or files a stored sweep definition names in its ``include`` list."""
-    include = json_object(spec_text).get("include", [])
-    return [name for name in include if isinstance(name, str)] if isinstance(include, list) else []
+    def message(self, partial: bool) -> str:
+        """A first line saying what is missing, then one line per remedy (a command, a series)."""
+        envs = {env for env, _, _ in self.absent}
+        names = list(dict.fromkeys(name if len(envs) <= 1 else f"{name} ({env})" for env, name, _ in self.absent))
+        said = []
+        if self.absent:
+            said.append(f"no sweep holds {', '.join(names)} ({len(self.absent)} of {self.series} series)")
+        if self.thin:
+            said.append(f"{len(self.thin)} series {'lacks' if len(self.thin) == 1 else 'lack'} settings")
+        if self.unfinished:
+            said.append(f"{len(self.unfinished)} series {'has' if len(self.unfinished) == 1 else 'have'} "
+                        "unfinished runs (aectl worker runs them)")
+        if self.ambiguous:
+            said.append("; ".join(self.ambiguous))
+        head = f"figure {self.figure} is partial: " if partial else f"figure {self.figure}: "
+        lines = [head + "; ".join(said) + ("" if partial else "; draw what exists with --allow-partial")
+                 + (", or create them:" if self.commands() and not partial else
+                    "; create them:" if self.commands() else "")]
+        lines += [f"  {command}" for command in self.commands()]
+        lines += [f"  {message}" for message, _ in self.thin] + [f"  {message}" for message in self.unfinished]
+        return "\n".join(lines)
 
 
 # -- drawing ---------------------------------------------------------------------------------------
@@ -183,9 +159,10 @@ class DrawnFigure:
     spec: FigureSpec
     figure: Any                 # matplotlib Figure
     tables: list                # tables.Table: what was drawn, with its numbers
-    missing: list[str]          # what the figure lacks (empty when complete)
+    missing: list[str]          # what the figure lacks, one phrase each (empty when complete)
     warnings: list[str]         # everything else worth saying (e.g. a series that does not sweep a parameter)
     scale: str
+    gaps: Gaps | None = None    # the same, grouped for a person (Gaps.message)
 
 
 def draw_figure(engine: Engine, figure_id: str, *, sweeps: tuple[str, ...] = (), allow_partial: bool = False,
@@ -197,17 +174,29 @@ def draw_figure(engine: Engine, figure_id: str, *, sweeps: tuple[str, ...] = (),
 
     spec = get_figure(figure_id)
     interval = interval or Interval()
-    found = find_variants(engine, spec, sweeps)
-    missing = list(found.missing)
-    keys = sorted(set(found.variants.values()))
+    matches = match_series(engine, spec, sweeps)
+    gaps = Gaps(spec.id, len(spec.envs) * len(spec.series), taken=tuple(matches.sweeps))
+    for env, index in matches.absent:
+        series = spec.series[index]
+        gaps.absent.append((env, series.name, _creating_preset(series, env)))
+    for (env, index), rivals in matches.ambiguous.items():
+        gaps.ambiguous.append(f"{spec.series[index].name} ({env}): held at different scales by sweeps "
+                              f"{', '.join(rivals)}; choose with --sweep")
+    for (env, index), match in matches.found.items():
+        if len(match.configs) < match.expected:
+            gaps.thin.append((f"{spec.series[index].name} ({env}, sweep {match.sweep}): holds "
+                              f"{len(match.configs)} of its {match.expected} settings", match.definition.preset))
+
     study = None
-    if keys:
+    if matches.found:
+        chosen_sweeps = tuple(sorted({m.sweep for m in matches.found.values()}))
+        labels = tuple(sorted({m.label for m in matches.found.values()}))
         try:
-            study = load_study(engine, Selection(labels=tuple(sorted({k[2] for k in keys}))))
+            study = load_study(engine, Selection(chosen_sweeps, labels=labels))
         except ReportError:
             study = None
     if study is not None:
-        study = _restrict(study, set(keys))
+        study = _restrict(study, {m.key: m.configs for m in matches.found.values()})
         scores = setting_scores(study)
         all_variants = {v.key: v for v in variants(study)}
         scored = set(map(tuple, scores.loc[scores["runs"] > 0, VARIANT_KEYS].to_numpy()))
@@ -215,27 +204,29 @@ def draw_figure(engine: Engine, figure_id: str, *, sweeps: tuple[str, ...] = (),
         scores, all_variants, scored = None, {}, set()
 
     chosen, styles = [], {}
-    for (env, index), key in sorted(found.variants.items(), key=lambda kv: (spec.envs.index(kv[0][0]), kv[0][1])):
+    for (env, index), match in sorted(matches.found.items(), key=lambda kv: (spec.envs.index(kv[0][0]), kv[0][1])):
         series = spec.series[index]
-        if key not in scored:
-            missing.append(f"{series.name} ({env}, sweep {key[0]}): no finished runs")
+        if match.key not in scored:
+            gaps.unfinished.append(f"{series.name} ({env}, sweep {match.sweep}): no finished runs")
             continue
-        variant = dataclasses.replace(all_variants[key], name=series.name)
+        variant = dataclasses.replace(all_variants[match.key], name=series.name)
         chosen.append(variant)
-        styles[variant.key] = STYLES[series.style]
+        if series.style is not None:
+            styles[variant.key] = STYLES[series.style]
     if scores is not None and chosen:
         drawn_keys = pd.MultiIndex.from_frame(scores[VARIANT_KEYS]).isin([v.key for v in chosen])
-        missing += shortfalls(scores[drawn_keys], {v.key: v.name for v in chosen})
+        gaps.unfinished += shortfalls(scores[drawn_keys], {v.key: v.name for v in chosen})
 
     used = sorted({v.sweep for v in chosen})
-    scale = "; ".join(sorted({describe_scale(found.scales.get(s, {})) for s in used})) or "nothing run"
-    if missing and not allow_partial:
-        raise ReportError(f"figure {spec.id} is incomplete: {'; '.join(missing)}; run the missing jobs "
-                          "(aectl status) or draw what exists with --allow-partial")
+    scale = "; ".join(sorted({describe_scale(matches.sweeps[s].scale) for s in used})) or "nothing run"
+    # the scale the figure is drawn at, or, with nothing drawn yet, the one this database works at
+    gaps.scale = _common_scale([matches.sweeps[s].scale for s in used or matches.sweeps])
+    if gaps and not allow_partial:
+        raise ReportError(gaps.message(partial=False))
     if not chosen:
-        raise ReportError(f"figure {spec.id}: nothing to draw; {'; '.join(missing)}")
+        raise ReportError(f"figure {spec.id}: nothing to draw; " + gaps.message(partial=True).split(": ", 1)[1])
 
-    title = f"Figure {spec.id}: {spec.title} ({scale}{', partial' if missing else ''})"
+    title = f"Figure {spec.id}: {spec.title} ({scale}{', partial' if gaps else ''})"
     warnings: list[str] = []
     if spec.kind == "curves":
         best = best_settings(scores).set_index(VARIANT_KEYS)
@@ -253,7 +244,7 @@ def draw_figure(engine: Engine, figure_id: str, *, sweeps: tuple[str, ...] = (),
             if len(curve.steps) == 0:
                 warnings.append(f"{variant.name} ({variant.env}): fewer evaluations than the smoothing window "
                                 f"{window}; nothing to draw")
-            drawn.append((variant, row, window))
+            drawn.append((variant, row, curve.window))
             curves.append((variant, curve))
         per_run = {env: default_per_run_lines(env) for env in spec.envs}
         figure = drawing.curves_figure(curves, per_run, styles=styles, title=title,
@@ -273,15 +264,32 @@ def draw_figure(engine: Engine, figure_id: str, *, sweeps: tuple[str, ...] = (),
         if not pieces:
             raise ReportError(f"figure {spec.id}: no series sweeps {', '.join(spec.params)}")
         sens = pd.concat(pieces, ignore_index=True)
-        figure = drawing.sensitivity_figure(sens, chosen, styles=styles, title=title)
+        figure = drawing.sensitivity_figure(sens, chosen, styles=styles, title=title, interval=interval)
         made = tables.sensitivity_tables(sens, chosen, interval, reduce, scale)
-    return DrawnFigure(spec, figure, made, missing, warnings, scale)
+    return DrawnFigure(spec, figure, made, gaps.items(), warnings, scale, gaps)
 
 
-def _restrict(study: Study, keys: set[tuple[str, str, str]]) -> Study:
-    """The study cut down to the given variants (load_study selects by label only)."""
+def _creating_preset(series: Series, env: str) -> str:
+    """The preset whose ``sweep create`` makes a series in an environment (its first that does)."""
+    found = definitions(series, env)
+    return found[0].preset if found else (series.presets[0] if series.presets else "thesis")
+
+
+def _common_scale(scales: list[dict]) -> dict:
+    """The scale most of the drawn sweeps share: the one a command creating the rest should use."""
+    if not scales:
+        return {}
+    texts = [json.dumps(scale, sort_keys=True) for scale in scales]
+    return json.loads(max(set(texts), key=lambda t: (texts.count(t), t)))
+
+
+def _restrict(study: Study, settings: dict[tuple[str, str, str], frozenset[str]]) -> Study:
+    """The study cut down to the given variants and, in each, to the series' own settings
+    (load_study selects by sweep and label only; a sweep may hold more settings than the series)."""
+    wanted = {(*key, config_id) for key, configs in settings.items() for config_id in configs}
+
     def keep(frame: pd.DataFrame) -> pd.DataFrame:
-        index = pd.MultiIndex.from_frame(frame[VARIANT_KEYS])
-        return frame[index.isin(list(keys))].reset_index(drop=True)
+        index = pd.MultiIndex.from_frame(frame[SETTING_KEYS])
+        return frame[index.isin(list(wanted))].reset_index(drop=True)
 
     return dataclasses.replace(study, members=keep(study.members), runs=keep(study.runs))

@@ -37,14 +37,28 @@ class ReportError(ValueError):
 
 @dataclasses.dataclass(frozen=True)
 class Selection:
-    """Which variants a report covers; None means all."""
+    """Which variants a report covers; None (or empty) means all.
 
-    sweep: str | None = None
+    ``sweep`` is one sweep name or several (a tuple): reports draw and tabulate several sweeps at once.
+    """
+
+    sweep: str | tuple[str, ...] | None = None
     env: str | None = None
     labels: tuple[str, ...] = ()
 
+    def __post_init__(self):
+        if isinstance(self.sweep, (list, tuple)):
+            object.__setattr__(self, "sweep", tuple(dict.fromkeys(self.sweep)) or None)
+
+    @property
+    def sweeps(self) -> tuple[str, ...]:
+        if self.sweep is None:
+            return ()
+        return (self.sweep,) if isinstance(self.sweep, str) else self.sweep
+
     def describe(self) -> str:
-        parts = [f"sweep {self.sweep!r}" if self.sweep else "",
+        names = self.sweeps
+        parts = [f"sweep{'s' if len(names) > 1 else ''} {', '.join(map(repr, names))}" if names else "",
                  f"env {self.env!r}" if self.env else "",
                  f"label {', '.join(map(repr, self.labels))}" if self.labels else ""]
         return ", ".join(p for p in parts if p) or "the whole database"
@@ -145,17 +159,18 @@ def _sweeps(conn, selection: Selection) -> dict[str, tuple[str, str, str]]:
     specs = {name: (spec, scale, source) for name, spec, scale, source in rows}
     if not specs:
         raise ReportError("the database holds no sweeps yet; create one with `aectl sweep create`")
-    if selection.sweep is not None:
-        if selection.sweep not in specs:
-            raise ReportError(f"no sweep named {selection.sweep!r}; known: {', '.join(specs)}")
-        specs = {selection.sweep: specs[selection.sweep]}
+    unknown = [name for name in selection.sweeps if name not in specs]
+    if unknown:
+        raise ReportError(f"no sweep named {', '.join(map(repr, unknown))}; known: {', '.join(specs)}")
+    if selection.sweeps:
+        specs = {name: specs[name] for name in specs if name in selection.sweeps}
     return specs
 
 
 def _filters(selection: Selection) -> list:
     where = []
-    if selection.sweep is not None:
-        where.append(Sweep.name == selection.sweep)
+    if selection.sweeps:
+        where.append(Sweep.name.in_(list(selection.sweeps)))
     if selection.env is not None:
         where.append(Config.env == selection.env)
     if selection.labels:
@@ -180,13 +195,13 @@ def _members(conn, selection: Selection) -> pd.DataFrame:
 
 def _nothing_matches(conn, selection: Selection) -> str:
     """Say which part of the selection matched nothing, listing what exists instead."""
-    scope = [Sweep.name == selection.sweep] if selection.sweep else []
+    scope = [Sweep.name.in_(list(selection.sweeps))] if selection.sweeps else []
     base = (select(Config.env, SweepMember.label).select_from(SweepMember)
             .join(Sweep, Sweep.id == SweepMember.sweep_id).join(Config, Config.id == SweepMember.config_id)
             .where(*scope).distinct())
     rows = conn.execute(base).all()
     envs = sorted({env for env, _ in rows})
-    where = f" in sweep {selection.sweep!r}" if selection.sweep else ""
+    where = f" in {Selection(selection.sweep).describe()}" if selection.sweeps else ""
     if not rows:
         return f"no configs{where}"
     if selection.env is not None and selection.env not in envs:

@@ -126,8 +126,9 @@ def _check_selection(conn, selection: Selection) -> None:
     names = conn.execute(select(Sweep.name).order_by(Sweep.name)).scalars().all()
     if not names:
         raise ReportError("the database holds no sweeps yet; create one with `aectl sweep create`")
-    if selection.sweep is not None and selection.sweep not in names:
-        raise ReportError(f"no sweep named {selection.sweep!r}; known: {', '.join(names)}")
+    unknown = [name for name in selection.sweeps if name not in names]
+    if unknown:
+        raise ReportError(f"no sweep named {', '.join(map(repr, unknown))}; known: {', '.join(names)}")
 
 
 # -- evaluations and episodes, in chunks -----------------------------------------------------------

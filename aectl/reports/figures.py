@@ -1,14 +1,21 @@
 """Drawing the reports with matplotlib's object API (no pyplot state, no display needed).
 
 The drawing functions return the ``Figure`` so that callers (and tests) can inspect exactly what was
-drawn: every variant's line carries the variant's name as its label; per-run lines and divergence
-markers carry a ``gid`` saying what they are.
+drawn: every variant's line carries the variant's name as its label; per-run lines, bands,
+divergence markers and reference lines carry a ``gid`` saying what they are.
+
+Every figure says on the image what it shows: its axis labels are words, and a note under the
+panels (the figure's ``supxlabel``) says what a line, a band or a bar is (standard error, or a
+bootstrap interval with its level and resamples) and how curves were smoothed, with the window
+the curves were smoothed by (the one the panel titles and the printed table give). Looks and
+sizes are styling.py's.
 """
 
 from __future__ import annotations
 
 import math
 import os
+import textwrap
 from pathlib import Path
 from typing import Any
 
@@ -20,16 +27,18 @@ import numpy as np
 import pandas as pd
 from matplotlib.figure import Figure
 
+from aectl.reports import styling
 from aectl.reports.curves import LearningCurve
 from aectl.reports.data import ReportError
-from aectl.reports.selection import ACTOR_LR, PANEL_TITLES, VALUE_LR, Variant
+from aectl.reports.selection import ACTOR_LR, VALUE_LR, Variant
 from aectl.reports.tables import format_sci, format_value
+from aectl.reports.uncertainty import Interval
 
 FIGURE_FORMATS = (".png", ".pdf", ".svg")
-PANEL_SIZE = (5.0, 3.6)
-LEGEND_WIDTH = 2.4         # inches added on the right for the legend the panels share
+PANEL_HEIGHT = 2.3         # inches, of a panel in a one- or two-panel row
 SMALL_MULTIPLES_FROM = 5   # this many series with every run drawn: a panel per series, as the study draws them
 SMALL_MULTIPLES_COLUMNS = 5
+CHARS_PER_INCH = 17        # of 7-point text: where a title or note wraps, how many legend columns fit
 
 
 def check_output(path: str | os.PathLike) -> Path:
@@ -50,15 +59,15 @@ def save_figure(figure: Figure, path: str | os.PathLike) -> Path:
     return path
 
 
-def variant_colors(chosen: list[Variant]) -> dict[str, Any]:
-    """One colour per series name, so that a series has the same colour in every panel."""
-    names = list(dict.fromkeys(v.name for v in chosen))
-    cmap = matplotlib.colormaps["tab10" if len(names) <= 10 else "tab20"]
-    return {name: cmap(i % cmap.N) for i, name in enumerate(names)}
+def looks_of(chosen: list[Variant], styles: dict | None = None) -> dict[str, styling.Look]:
+    """A look per series name (the same in every panel); ``styles`` maps a variant key to a line style."""
+    fixed = {v.name: styles[v.key] for v in chosen if styles and v.key in styles}
+    return styling.series_looks([v.name for v in chosen], fixed)
 
 
-def _grid(rows: int, cols: int) -> tuple[Figure, np.ndarray]:
-    figure = Figure(figsize=(PANEL_SIZE[0] * cols, PANEL_SIZE[1] * rows), layout="constrained")
+def _grid(rows: int, cols: int, panel_height: float = PANEL_HEIGHT) -> tuple[Figure, np.ndarray]:
+    """Panels sized for a paper: one column (3.5 in) for one panel across, two columns (7 in) else."""
+    figure = Figure(figsize=(styling.figure_width(cols), panel_height * rows + 0.9), layout="constrained")
     axes = np.atleast_2d(figure.subplots(rows, cols, squeeze=False))
     return figure, axes
 
@@ -67,21 +76,75 @@ def _panel_order(panel: str) -> tuple[int, str]:
     return ({ACTOR_LR: 0, VALUE_LR: 1}.get(panel, 2), panel)
 
 
+def _wrap(text: str, figure: Figure, size: float = styling.SMALL_FONT) -> str:
+    width = figure.get_size_inches()[0]
+    return textwrap.fill(text, width=max(30, int(width * CHARS_PER_INCH * styling.SMALL_FONT / size)))
+
+
+def _finish(figure: Figure, title: str | None, note: str) -> None:
+    """The title above the panels and the note saying what is drawn below them."""
+    if title:
+        figure.suptitle(_wrap(title, figure, styling.FONT + 1), fontsize=styling.FONT + 1)
+    figure.supxlabel(_wrap(note, figure), fontsize=styling.SMALL_FONT, color="0.25")
+
+
+def band_words(interval: Interval) -> str:
+    """What a band or an error bar is, in words."""
+    if interval.is_bootstrap:
+        return f"{interval.level:.0%} bootstrap CI of the mean over runs ({interval.resamples} resamples)"
+    return "± 1 standard error over runs"
+
+
+def _style_axes(ax, xlabel: str, ylabel: str) -> None:
+    ax.set_xlabel(xlabel, fontsize=styling.FONT)
+    ax.set_ylabel(ylabel, fontsize=styling.FONT)
+    ax.tick_params(labelsize=styling.SMALL_FONT)
+    ax.grid(alpha=0.3)
+
+
+def _references(ax, env: str) -> None:
+    """The environment's reference returns (Bimodal: the optimal and the sub-optimal action)."""
+    for value, what in styling.REFERENCES.get(env, ()):
+        ax.axhline(value, color="0.45", linewidth=0.8, linestyle=(0, (1, 1.5)), zorder=0.5,
+                   gid=f"reference:{value:.1f}", label="_nolegend_")
+        ax.text(0.99, value, f"{what} ({value:.1f})", transform=ax.get_yaxis_transform(), ha="right",
+                va="bottom", fontsize=styling.SMALL_FONT - 1.5, color="0.35", gid=f"reference-text:{value:.1f}")
+
+
+def _legend(figure: Figure, axes) -> None:
+    """One legend for all panels, under the title: a series has one look in every panel, and a
+    legend inside a panel hides the curves it explains, one beside them takes the plot's width."""
+    handles: dict[str, Any] = {}
+    for ax in np.ravel(axes):
+        if ax.get_visible():
+            for handle, label in zip(*ax.get_legend_handles_labels()):
+                handles.setdefault(label, handle)
+    if not handles:
+        return
+    longest = max(len(label) for label in handles) + 6
+    columns = max(1, min(len(handles), int(figure.get_size_inches()[0] * CHARS_PER_INCH // longest)))
+    figure.legend(list(handles.values()), list(handles), loc="outside upper center", ncols=columns,
+                  fontsize=styling.SMALL_FONT, frameon=False, handlelength=2.6, columnspacing=1.2)
+
+
 # -- sensitivity ---------------------------------------------------------------------------------
 def sensitivity_figure(sens: pd.DataFrame, chosen: list[Variant], styles: dict | None = None,
-                       title: str | None = None) -> Figure:
-    """One panel per (env, parameter); per variant, score against value with standard-error bars.
+                       title: str | None = None, interval: Interval | None = None) -> Figure:
+    """One panel per (env, parameter); per variant, score against value with error bars.
 
-    The bars are the rows' ci_low/ci_high (score ± se by default, or a bootstrap interval).
+    The bars are the rows' ci_low/ci_high (score ± se by default, or a bootstrap interval; the
+    note under the panels says which, ``interval`` being what made them).
 
     A value whose best setting still has a diverged run scores -inf: it is drawn as a downward
     triangle on the panel's lower edge instead of vanishing from the curve. Artists' gids:
-    ``score:<name>`` (the curve), ``se:<name>`` (its error bars), ``diverged:<name>`` (markers).
+    ``score:<name>`` (the curve), ``se:<name>`` (its error bars), ``diverged:<name>`` (markers),
+    ``reference:<value>`` (Bimodal's reference returns).
     """
     envs = list(dict.fromkeys(v.env for v in chosen if v.env in set(sens["env"])))
     panels = {env: sorted(sens.loc[sens["env"] == env, "panel"].unique(), key=_panel_order) for env in envs}
     figure, axes = _grid(len(envs), max(len(p) for p in panels.values()))
-    colors = variant_colors(chosen)
+    looks = looks_of(chosen, styles)
+    diverged = False
     for r, env in enumerate(envs):
         for c in range(axes.shape[1]):
             ax = axes[r, c]
@@ -89,31 +152,26 @@ def sensitivity_figure(sens: pd.DataFrame, chosen: list[Variant], styles: dict |
                 ax.set_visible(False)
                 continue
             panel = panels[env][c]
-            _draw_sensitivity_panel(ax, sens[(sens["env"] == env) & (sens["panel"] == panel)], chosen, colors,
-                                    styles)
-            ax.set_title(f"{env}: {PANEL_TITLES.get(panel, panel.replace('_', ' '))}", fontsize=10)
-            ax.set_ylabel("Mean evaluation return (area under curve)")
-    _legends(figure, axes)
-    if title:
-        figure.suptitle(title, fontsize=11)
+            data = sens[(sens["env"] == env) & (sens["panel"] == panel)]
+            diverged |= _draw_sensitivity_panel(ax, data, chosen, looks)
+            _references(ax, env)
+            ax.set_title(env, fontsize=styling.FONT)
+            _style_axes(ax, _param_words(data), "Mean return over evaluations")
+    _legend(figure, axes)
+    note = (f"Each point: the best setting with that value (over the other swept parameters); its score is "
+            f"the mean over runs of a run's mean return over all its evaluations. Bars: "
+            f"{band_words(interval or Interval())}."
+            + (" ▼: every setting with that value had a run diverge (score -inf)." if diverged else ""))
+    _finish(figure, title, note)
     return figure
 
 
-def _legends(figure: Figure, axes: np.ndarray) -> None:
-    """One legend for all panels, right of them: a variant has the same colour in every panel, and a
-    legend inside a panel hides the curves it explains."""
-    handles: dict[str, Any] = {}
-    for ax in axes.flat:
-        if ax.get_visible():
-            for handle, label in zip(*ax.get_legend_handles_labels()):
-                handles.setdefault(label, handle)
-    if not handles:
-        return
-    columns = 1 if len(handles) <= 24 else 2
-    figure.legend(list(handles.values()), list(handles), loc="outside right center", fontsize=7, ncols=columns,
-                  frameon=False)
-    width, height = figure.get_size_inches()
-    figure.set_size_inches(width + LEGEND_WIDTH * columns, height)
+def _param_words(data: pd.DataFrame) -> str:
+    """The x axis of a sensitivity panel in words; value_lr names whichever rates its series have."""
+    params = sorted(data["param"].unique())
+    if len(params) == 1:
+        return styling.axis_words(params[0])
+    return styling.axis_words(VALUE_LR if data["panel"].iloc[0] == VALUE_LR else " / ".join(params))
 
 
 def _error_bars(points: pd.DataFrame, y: np.ndarray):
@@ -128,7 +186,8 @@ def _error_bars(points: pd.DataFrame, y: np.ndarray):
     return np.vstack([np.where(usable, below, np.nan), np.where(usable, above, np.nan)])
 
 
-def _draw_sensitivity_panel(ax, data: pd.DataFrame, chosen: list[Variant], colors, styles=None) -> None:
+def _draw_sensitivity_panel(ax, data: pd.DataFrame, chosen: list[Variant], looks) -> bool:
+    """Draw one panel's curves; True when a value was drawn as diverged."""
     values = data["value"].to_numpy()
     numeric = all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values)
     log_axis = numeric and all(float(v) > 0 for v in values)
@@ -138,12 +197,13 @@ def _draw_sensitivity_panel(ax, data: pd.DataFrame, chosen: list[Variant], color
         mine = data[(data["sweep"] == variant.sweep) & (data["label"] == variant.label)]
         if mine.empty:
             continue
+        look = looks[variant.name]
         x = np.asarray([positions[v] for v in mine["value"]], dtype=float)
         y = mine["score"].to_numpy(dtype=float)
         finite = np.isfinite(y)
-        drawn = ax.errorbar(x, np.where(finite, y, np.nan), yerr=_error_bars(mine, y), marker="o",
-                            markersize=4, capsize=3, linewidth=1.4, color=colors[variant.name], label=variant.name,
-                            linestyle=(styles or {}).get(variant.key, "-"))
+        drawn = ax.errorbar(x, np.where(finite, y, np.nan), yerr=_error_bars(mine, y), marker=look.marker,
+                            markersize=3.5, capsize=2, linewidth=1.1, elinewidth=0.8, color=look.color,
+                            label=variant.name, linestyle=look.linestyle)
         data_line, _caps, bars = drawn.lines
         data_line.set_gid(f"score:{variant.name}")
         for collection in bars:
@@ -158,12 +218,11 @@ def _draw_sensitivity_panel(ax, data: pd.DataFrame, chosen: list[Variant], color
         low, high = ax.get_ylim()
         floor = low if math.isfinite(low) else 0.0
         for i, (xi, variant) in enumerate(diverged_points):
-            ax.plot([xi], [floor], linestyle="none", marker="v", markersize=7, color=colors[variant.name],
+            ax.plot([xi], [floor], linestyle="none", marker="v", markersize=6, color=looks[variant.name].color,
                     gid=f"diverged:{variant.name}", label="diverged (-inf)" if i == 0 else "_nolegend_",
                     clip_on=False)
         ax.set_ylim(low, high)
-    ax.set_xlabel(data["param"].iloc[0] if data["param"].nunique() == 1 else " / ".join(sorted(data["param"].unique())))
-    ax.grid(alpha=0.3)
+    return bool(diverged_points)
 
 
 def _positions(values, numeric: bool) -> dict[Any, float]:
@@ -183,64 +242,66 @@ def curves_figure(curves: list[tuple[Variant, LearningCurve]], per_run_lines: di
     Where every run is drawn (Bimodal) and there are many variants, overlaid runs would hide each
     other: one env then gets small multiples, a panel per variant with its runs faint and its mean
     dark, on shared axes, as the study draws its Bimodal figures. ``styles`` maps a variant key to a
-    matplotlib line style (the study draws earlier results dotted in Figure 9.3); ``envs`` fixes the
-    panel order (default: as the curves come). Artists' gids: ``mean:<name>``, ``se:<name>`` (the
-    band) and ``run:<name>:<seed>``.
+    matplotlib line style that overrides styling's; ``envs`` fixes the panel order (default: as
+    the curves come); two panels share a row, three or four make a 2 x 2 grid. Artists' gids:
+    ``mean:<name>``, ``se:<name>`` (the band), ``run:<name>:<seed>``, ``reference:<value>``.
     """
     envs = envs or list(dict.fromkeys(v.env for v, _ in curves))
-    colors = variant_colors([v for v, _ in curves])
-    styles = styles or {}
+    looks = looks_of([v for v, _ in curves], styles)
     if len(envs) == 1 and per_run_lines.get(envs[0], False) and len(curves) >= SMALL_MULTIPLES_FROM:
-        return _small_multiples(curves, envs[0], colors, styles, title)
-    figure, axes = _grid(1, len(envs))
-    for c, env in enumerate(envs):
-        ax = axes[0, c]
+        return _small_multiples(curves, envs[0], looks, title)
+    columns = 1 if len(envs) == 1 else 2
+    figure, axes = _grid(math.ceil(len(envs) / columns), columns)
+    for ax in list(axes.flat)[len(envs):]:
+        ax.set_visible(False)
+    for ax, env in zip(axes.flat, envs):
         mine = [(variant, curve) for variant, curve in curves if variant.env == env]
         for variant, curve in mine:
             # One panel: the legend can say each series' runs; several: each panel's title does.
             label = f"{variant.name} ({_runs_note(curve)})" if len(envs) == 1 else variant.name
-            _draw_curve(ax, variant, curve, colors[variant.name], styles.get(variant.key, "-"),
-                        per_run_lines.get(env, False), label)
+            _draw_curve(ax, variant, curve, looks[variant.name], per_run_lines.get(env, False), label)
+        _references(ax, env)
         runs = "" if len(envs) == 1 else _runs_range(mine)
-        ax.set_title(f"{env}: best setting of each variant{runs}{_smoothing(mine)}", fontsize=10)
-        _curve_axes(ax)
-    _legends(figure, axes)
-    if title:
-        figure.suptitle(title, fontsize=11)
+        ax.set_title(f"{env}{runs}{_smoothing(mine)}", fontsize=styling.FONT)
+        _style_axes(ax, "Training steps", "Evaluation return")
+    _legend(figure, axes)
+    _finish(figure, title, _curves_note(curves, per_run_lines))
     return figure
 
 
-def _small_multiples(curves, env: str, colors, styles, title: str | None) -> Figure:
+def _small_multiples(curves, env: str, looks, title: str | None) -> Figure:
     columns = min(SMALL_MULTIPLES_COLUMNS, len(curves))
     rows = math.ceil(len(curves) / columns)
-    figure = Figure(figsize=(3.0 * columns, 2.4 * rows + 0.4), layout="constrained")
+    figure = Figure(figsize=(styling.TWO_COLUMNS, 1.5 * rows + 1.0), layout="constrained")
     axes = figure.subplots(rows, columns, squeeze=False, sharex=True, sharey=True)
     for ax, (variant, curve) in zip(axes.flat, curves):
-        _draw_curve(ax, variant, curve, colors[variant.name], styles.get(variant.key, "-"), True, variant.name)
-        ax.set_title(f"{variant.name} ({_runs_note(curve)})", fontsize=9)
-        ax.grid(alpha=0.3)
+        _draw_curve(ax, variant, curve, looks[variant.name], True, variant.name)
+        _references(ax, env)
+        ax.set_title(f"{variant.name} ({_runs_note(curve)})", fontsize=styling.SMALL_FONT)
+        _style_axes(ax, "", "")
     for ax in list(axes.flat)[len(curves):]:
         ax.set_visible(False)
     for ax in axes[-1]:
-        ax.set_xlabel("Training steps")
+        ax.set_xlabel("Training steps", fontsize=styling.FONT)
     for ax in axes[:, 0]:
-        ax.set_ylabel("Mean evaluation return")
-    heading = f"{env}: best setting of each variant; faint lines are runs, the dark line their mean{_smoothing(curves)}"
-    figure.suptitle(f"{title}\n{heading}" if title else heading, fontsize=11)
+        ax.set_ylabel("Evaluation return", fontsize=styling.FONT)
+    heading = f"{env}: best setting of each series{_smoothing(curves)}"
+    _finish(figure, f"{title}. {heading}" if title else heading, _curves_note(curves, {env: True}))
     return figure
 
 
-def _draw_curve(ax, variant: Variant, curve: LearningCurve, color, style: str, per_run: bool,
+def _draw_curve(ax, variant: Variant, curve: LearningCurve, look: styling.Look, per_run: bool,
                 label: str) -> None:
     if per_run:
         for seed, (steps, values) in curve.runs.items():
-            ax.plot(steps, values, color=color, alpha=0.15, linewidth=0.6,
+            ax.plot(steps, values, color=look.color, alpha=0.2, linewidth=0.5,
                     gid=f"run:{variant.name}:{seed}", label="_nolegend_", zorder=1)
     ax.fill_between(curve.steps, curve.low, curve.high,
-                    color=color, alpha=0.25, linewidth=0, gid=f"se:{variant.name}", zorder=2)
-    # A curve of one or two evaluations (a very short run) would be an invisible line: mark its points.
-    ax.plot(curve.steps, curve.mean, color=color, linewidth=1.6, label=label, gid=f"mean:{variant.name}",
-            zorder=3, linestyle=style, marker="o" if len(curve.steps) < 3 else None, markersize=4)
+                    color=look.color, alpha=0.2, linewidth=0, gid=f"se:{variant.name}", zorder=2)
+    # Markers tell series apart where colours do not (print, colour blindness); a few per curve.
+    every = max(1, len(curve.steps) // styling.MARKERS_PER_CURVE)
+    ax.plot(curve.steps, curve.mean, color=look.color, linewidth=1.2, label=label, gid=f"mean:{variant.name}",
+            zorder=3, linestyle=look.linestyle, marker=look.marker, markersize=3.5, markevery=every)
 
 
 def _runs_note(curve: LearningCurve) -> str:
@@ -258,12 +319,27 @@ def _runs_range(curves) -> str:
     return f" ({text} run{'s' if counts[-1] != 1 else ''}" + (f", {diverged} diverged" if diverged else "") + ")"
 
 
+def _windows(curves) -> list[int]:
+    return sorted({curve.window for _, curve in curves})
+
+
 def _smoothing(curves) -> str:
-    windows = {curve.window for _, curve in curves}
-    return "" if windows <= {1} else f", moving average of {'/'.join(map(str, sorted(windows)))}"
+    windows = _windows(curves)
+    return "" if windows in ([], [1]) else f", moving average of {'/'.join(map(str, windows))}"
 
 
-def _curve_axes(ax) -> None:
-    ax.set_xlabel("Training steps")
-    ax.set_ylabel("Mean evaluation return")
-    ax.grid(alpha=0.3)
+def _curves_note(curves, per_run_lines: dict[str, bool]) -> str:
+    """What a curves figure draws: the line, the band, the faint lines, the smoothing (its window)."""
+    intervals = {band_words(curve.interval) for _, curve in curves} or {band_words(Interval())}
+    by_env: dict[str, list] = {}
+    for variant, curve in curves:
+        by_env.setdefault(variant.env, []).append((variant, curve))
+    smoothing = []
+    for env, mine in by_env.items():
+        windows = _windows(mine)
+        text = ("none" if windows == [1] else
+                f"a trailing moving average of {'/'.join(map(str, windows))} evaluations per run, before averaging")
+        smoothing.append(text if len(by_env) == 1 else f"{env}: {text}")
+    faint = any(per_run_lines.get(env, False) for env in by_env)
+    return (f"Line: mean over runs of each series' best setting; shaded: {'; '.join(sorted(intervals))}"
+            + ("; faint lines: single runs" if faint else "") + f". Smoothing: {'; '.join(smoothing)}.")
