@@ -14,6 +14,7 @@ import pytest
 from aectl.reports import open_database
 from aectl.reports.catalogue import draw_figure, figures as figure_catalogue
 from aectl.reports.data import ReportError
+from aectl.reports.figures import note_of
 from aectl.reports.matching import match_series
 from aectl.reports.styling import PALETTE, series_looks
 from aectl.reports.uncertainty import parse_interval
@@ -250,7 +251,7 @@ def test_a_method_evaluated_two_ways_keeps_its_colour_solid_for_sample_dashed_fo
     assert (ax.get_xlabel(), ax.get_ylabel()) == ("Training steps", "Evaluation return")
     # one panel: a paper column wide; the legend sits outside the panel, above it
     assert drawn.figure.get_size_inches()[0] == 3.5 and ax.get_legend() is None and len(drawn.figure.legends) == 1
-    note = drawn.figure.get_supxlabel().replace("\n", " ")
+    note = note_of(drawn.figure)
     assert "shaded: ± 1 standard error over runs" in note and "Smoothing: none." in note
 
 
@@ -275,7 +276,7 @@ def test_sensitivity_figure_words_references_and_bootstrap_note(url):
     assert ax.get_xscale() == "log"
     assert {line.get_gid() for line in ax.lines if (line.get_gid() or "").startswith("reference:")} == \
         {"reference:1.5", "reference:1.0"}
-    note = drawn.figure.get_supxlabel().replace("\n", " ")
+    note = note_of(drawn.figure)
     assert "Bars: 95% bootstrap CI of the mean over runs (200 resamples)." in note
     scores = [line for line in ax.lines if (line.get_gid() or "").startswith("score:")]
     assert len({line.get_color() for line in scores}) == len({line.get_marker() for line in scores}) == 3
@@ -289,7 +290,7 @@ def test_the_smoothing_window_is_the_same_in_panel_note_and_table(url):
     drawn = _draw(url, "7.1", allow_partial=True)
     ax = drawn.figure.axes[0]
     assert ax.get_title() == "Pendulum, moving average of 5"
-    assert "a trailing moving average of 5 evaluations per run" in drawn.figure.get_supxlabel().replace("\n", " ")
+    assert "a trailing moving average of 5 evaluations per run" in note_of(drawn.figure)
     table = drawn.tables[0]
     assert {row[table.columns.index("Smoothing")] for row in table.rows} == {"moving average of 5"}
     assert {record["window"] for record in table.records} == {5}

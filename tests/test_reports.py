@@ -377,7 +377,7 @@ def test_many_bimodal_series_get_a_panel_each_and_few_share_one():
     shown = [ax for ax in figure.axes if ax.get_visible()]
     assert len(shown) == 7 and len(figure.axes) == 10           # a 2 x 5 grid, three panels hidden
     for ax, (v, curve) in zip(shown, many):                     # each panel: one variant, its runs and mean
-        assert ax.get_title() == f"{v.name} (3 runs)"
+        assert ax.get_title() == f"{v.name}\n(3 runs)"
         assert {line.get_gid() for line in ax.lines} == {f"mean:{v.name}", "reference:1.0", "reference:1.5"} | {
             f"run:{v.name}:{s}" for s in range(3)}
         np.testing.assert_allclose([l for l in ax.lines if l.get_gid() == f"mean:{v.name}"][0].get_ydata(), curve.mean)

@@ -5,7 +5,8 @@ drawn: every variant's line carries the variant's name as its label; per-run lin
 divergence markers and reference lines carry a ``gid`` saying what they are.
 
 Every figure says on the image what it shows: its axis labels are words, and a note under the
-panels (the figure's ``supxlabel``) says what a line, a band or a bar is (standard error, or a
+panels (``note_of``: the legend's title, or the figure's ``supxlabel`` without a legend) says what
+a line, a band or a bar is (standard error, or a
 bootstrap interval with its level and resamples) and how curves were smoothed, with the window
 the curves were smoothed by (the one the panel titles and the printed table give). Looks and
 sizes are styling.py's.
@@ -81,11 +82,28 @@ def _wrap(text: str, figure: Figure, size: float = styling.SMALL_FONT) -> str:
     return textwrap.fill(text, width=max(30, int(width * CHARS_PER_INCH * styling.SMALL_FONT / size)))
 
 
-def _finish(figure: Figure, title: str | None, note: str) -> None:
-    """The title above the panels and the note saying what is drawn below them."""
+def _finish(figure: Figure, axes, title: str | None, note: str) -> None:
+    """The title above the panels; under them the legend, headed by the note saying what is drawn
+    (or the note alone when there is no legend: constrained layout places one of the two there)."""
+    title = _wrap(title, figure, styling.FONT + 1) if title else ""
     if title:
-        figure.suptitle(_wrap(title, figure, styling.FONT + 1), fontsize=styling.FONT + 1)
-    figure.supxlabel(_wrap(note, figure), fontsize=styling.SMALL_FONT, color="0.25")
+        figure.suptitle(title, fontsize=styling.FONT + 1)
+    note = _wrap(note, figure)
+    legend = _legend(figure, axes, note)
+    if legend is None:
+        figure.supxlabel(note, fontsize=styling.SMALL_FONT, color="0.25")
+    # The text around the panels takes height of its own; the panels keep theirs.
+    entries = len(legend.get_texts()) if legend else 0
+    rows = math.ceil(entries / legend._ncols) if legend else 0
+    lines = note.count("\n") + 1 + title.count("\n")
+    width, height = figure.get_size_inches()
+    figure.set_size_inches(width, height + 0.15 * rows + 0.12 * lines)
+
+
+def note_of(figure: Figure) -> str:
+    """The note a figure carries under its panels (what lines, bands and bars are), unwrapped."""
+    text = figure.legends[0].get_title().get_text() if figure.legends else figure.get_supxlabel()
+    return " ".join(text.split())
 
 
 def band_words(interval: Interval) -> str:
@@ -102,29 +120,35 @@ def _style_axes(ax, xlabel: str, ylabel: str) -> None:
     ax.grid(alpha=0.3)
 
 
-def _references(ax, env: str) -> None:
-    """The environment's reference returns (Bimodal: the optimal and the sub-optimal action)."""
+def _references(ax, env: str, named: bool = True) -> None:
+    """The environment's reference returns (Bimodal: the optimal and the sub-optimal action);
+    ``named`` writes what each is under its line (small multiples name them in one panel only)."""
     for value, what in styling.REFERENCES.get(env, ()):
         ax.axhline(value, color="0.45", linewidth=0.8, linestyle=(0, (1, 1.5)), zorder=0.5,
                    gid=f"reference:{value:.1f}", label="_nolegend_")
-        ax.text(0.99, value, f"{what} ({value:.1f})", transform=ax.get_yaxis_transform(), ha="right",
-                va="bottom", fontsize=styling.SMALL_FONT - 1.5, color="0.35", gid=f"reference-text:{value:.1f}")
+        if named:
+            ax.text(0.98, value, f"{what} ({value:.1f})", transform=ax.get_yaxis_transform(), ha="right",
+                    va="top", fontsize=styling.SMALL_FONT - 1, color="0.3", gid=f"reference-text:{value:.1f}")
 
 
-def _legend(figure: Figure, axes) -> None:
-    """One legend for all panels, under the title: a series has one look in every panel, and a
-    legend inside a panel hides the curves it explains, one beside them takes the plot's width."""
+def _legend(figure: Figure, axes, note: str):
+    """One legend for all panels, under them, headed by the note: a series has one look in every
+    panel, and a legend inside a panel hides the curves it explains, one beside them takes the
+    plot's width. None when nothing has a label."""
     handles: dict[str, Any] = {}
     for ax in np.ravel(axes):
         if ax.get_visible():
             for handle, label in zip(*ax.get_legend_handles_labels()):
                 handles.setdefault(label, handle)
     if not handles:
-        return
+        return None
     longest = max(len(label) for label in handles) + 6
     columns = max(1, min(len(handles), int(figure.get_size_inches()[0] * CHARS_PER_INCH // longest)))
-    figure.legend(list(handles.values()), list(handles), loc="outside upper center", ncols=columns,
-                  fontsize=styling.SMALL_FONT, frameon=False, handlelength=2.6, columnspacing=1.2)
+    legend = figure.legend(list(handles.values()), list(handles), loc="outside lower center", ncols=columns,
+                           fontsize=styling.SMALL_FONT, frameon=False, handlelength=2.6, columnspacing=1.2,
+                           title=note, title_fontsize=styling.SMALL_FONT)
+    legend.get_title().set_color("0.25")
+    return legend
 
 
 # -- sensitivity ---------------------------------------------------------------------------------
@@ -157,12 +181,11 @@ def sensitivity_figure(sens: pd.DataFrame, chosen: list[Variant], styles: dict |
             _references(ax, env)
             ax.set_title(env, fontsize=styling.FONT)
             _style_axes(ax, _param_words(data), "Mean return over evaluations")
-    _legend(figure, axes)
     note = (f"Each point: the best setting with that value (over the other swept parameters); its score is "
             f"the mean over runs of a run's mean return over all its evaluations. Bars: "
             f"{band_words(interval or Interval())}."
             + (" ▼: every setting with that value had a run diverge (score -inf)." if diverged else ""))
-    _finish(figure, title, note)
+    _finish(figure, axes, title, note)
     return figure
 
 
@@ -264,8 +287,7 @@ def curves_figure(curves: list[tuple[Variant, LearningCurve]], per_run_lines: di
         runs = "" if len(envs) == 1 else _runs_range(mine)
         ax.set_title(f"{env}{runs}{_smoothing(mine)}", fontsize=styling.FONT)
         _style_axes(ax, "Training steps", "Evaluation return")
-    _legend(figure, axes)
-    _finish(figure, title, _curves_note(curves, per_run_lines))
+    _finish(figure, axes, title, _curves_note(curves, per_run_lines))
     return figure
 
 
@@ -274,10 +296,10 @@ def _small_multiples(curves, env: str, looks, title: str | None) -> Figure:
     rows = math.ceil(len(curves) / columns)
     figure = Figure(figsize=(styling.TWO_COLUMNS, 1.5 * rows + 1.0), layout="constrained")
     axes = figure.subplots(rows, columns, squeeze=False, sharex=True, sharey=True)
-    for ax, (variant, curve) in zip(axes.flat, curves):
+    for i, (ax, (variant, curve)) in enumerate(zip(axes.flat, curves)):
         _draw_curve(ax, variant, curve, looks[variant.name], True, variant.name)
-        _references(ax, env)
-        ax.set_title(f"{variant.name} ({_runs_note(curve)})", fontsize=styling.SMALL_FONT)
+        _references(ax, env, named=i == 0)
+        ax.set_title(f"{variant.name}\n({_runs_note(curve)})", fontsize=styling.SMALL_FONT)
         _style_axes(ax, "", "")
     for ax in list(axes.flat)[len(curves):]:
         ax.set_visible(False)
@@ -286,7 +308,7 @@ def _small_multiples(curves, env: str, looks, title: str | None) -> Figure:
     for ax in axes[:, 0]:
         ax.set_ylabel("Evaluation return", fontsize=styling.FONT)
     heading = f"{env}: best setting of each series{_smoothing(curves)}"
-    _finish(figure, f"{title}. {heading}" if title else heading, _curves_note(curves, {env: True}))
+    _finish(figure, axes, f"{title}. {heading}" if title else heading, _curves_note(curves, {env: True}))
     return figure
 
 

@@ -21,8 +21,9 @@ import dataclasses
 import re
 
 # Paul Tol's muted scheme (9 colours) and black: ten series before a colour repeats.
-PALETTE = ("#332288", "#CC6677", "#117733", "#DDCC77", "#88CCEE", "#882255", "#44AA99", "#999933",
-           "#AA4499", "#000000")
+# The pale ones (cyan, sand) come late: with few series every line is a strong colour.
+PALETTE = ("#332288", "#CC6677", "#117733", "#882255", "#44AA99", "#999933", "#AA4499", "#88CCEE",
+           "#DDCC77", "#000000")
 MARKERS = ("o", "s", "^", "D", "v", "P", "X", "<", ">", "*")
 LINE_STYLES = ("-", "--", "-.", ":")
 WAY_STYLES = {"sample": "-", "mean": "--"}
