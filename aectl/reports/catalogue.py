@@ -106,6 +106,7 @@ class Gaps:
                 preset's ``aectl sweep create`` makes them
     thin        a series held with only some of its settings (the same command adds the rest)
     unfinished  a series whose settings have fewer finished runs than asked for (``aectl worker``)
+    idle        sweep -> the series it holds without a single finished run (one line per sweep)
     ambiguous   a series two sweeps at different scales serve equally well (``--sweep``)
     """
 
@@ -114,17 +115,20 @@ class Gaps:
     absent: list[tuple[str, str, str]] = dataclasses.field(default_factory=list)
     thin: list[tuple[str, str]] = dataclasses.field(default_factory=list)        # (message, preset)
     unfinished: list[str] = dataclasses.field(default_factory=list)
+    idle: dict[str, list[str]] = dataclasses.field(default_factory=dict)
     ambiguous: list[str] = dataclasses.field(default_factory=list)
     scale: dict = dataclasses.field(default_factory=dict)                      # for the commands
     taken: tuple[str, ...] = ()                                                # sweep names in use
 
     def __bool__(self) -> bool:
-        return bool(self.absent or self.thin or self.unfinished or self.ambiguous)
+        return bool(self.absent or self.thin or self.unfinished or self.idle or self.ambiguous)
 
     def items(self) -> list[str]:
         """Every gap as one phrase (the API's ``DrawnFigure.missing``)."""
         return ([f"{name} ({env}): in no sweep" for env, name, _ in self.absent]
-                + [message for message, _ in self.thin] + self.unfinished + self.ambiguous)
+                + [message for message, _ in self.thin] + self.unfinished
+                + [f"{name} (sweep {sweep}): no finished runs" for sweep, names in self.idle.items() for name in names]
+                + self.ambiguous)
 
     def commands(self) -> list[str]:
         presets = dict.fromkeys([p for _, _, p in self.absent] + [p for _, p in self.thin])
@@ -139,9 +143,9 @@ class Gaps:
             said.append(f"no sweep holds {', '.join(names)} ({len(self.absent)} of {self.series} series)")
         if self.thin:
             said.append(f"{len(self.thin)} series {'lacks' if len(self.thin) == 1 else 'lack'} settings")
-        if self.unfinished:
-            said.append(f"{len(self.unfinished)} series {'has' if len(self.unfinished) == 1 else 'have'} "
-                        "unfinished runs (aectl worker runs them)")
+        waiting = len(self.unfinished) + sum(map(len, self.idle.values()))
+        if waiting:
+            said.append(f"{waiting} series {'has' if waiting == 1 else 'have'} unfinished runs (aectl worker runs them)")
         if self.ambiguous:
             said.append("; ".join(self.ambiguous))
         head = f"figure {self.figure} is partial: " if partial else f"figure {self.figure}: "
@@ -150,6 +154,7 @@ class Gaps:
                     "; create them:" if self.commands() else "")]
         lines += [f"  {command}" for command in self.commands()]
         lines += [f"  {message}" for message, _ in self.thin] + [f"  {message}" for message in self.unfinished]
+        lines += [f"  no finished runs yet in sweep {sweep}: {', '.join(names)}" for sweep, names in self.idle.items()]
         return "\n".join(lines)
 
 
@@ -207,7 +212,7 @@ def draw_figure(engine: Engine, figure_id: str, *, sweeps: tuple[str, ...] = (),
     for (env, index), match in sorted(matches.found.items(), key=lambda kv: (spec.envs.index(kv[0][0]), kv[0][1])):
         series = spec.series[index]
         if match.key not in scored:
-            gaps.unfinished.append(f"{series.name} ({env}, sweep {match.sweep}): no finished runs")
+            gaps.idle.setdefault(match.sweep, []).append(series.name if len(spec.envs) == 1 else f"{series.name} ({env})")
             continue
         variant = dataclasses.replace(all_variants[match.key], name=series.name)
         chosen.append(variant)
