@@ -23,7 +23,7 @@ report_app = typer.Typer(
 )
 
 SweepOption = Annotated[Optional[list[str]], typer.Option(
-    "--sweep", help="Only this sweep; repeat for several (default: every sweep).")]
+    "--sweep", metavar="NAME", help="Only this sweep; repeat for several (default: every sweep).")]
 EnvOption = Annotated[Optional[str], typer.Option("--env", help="Only this environment, e.g. Bimodal.")]
 LabelOption = Annotated[Optional[list[str]], typer.Option(
     "--label", help="Only variants with this label; repeat for several.")]
@@ -249,7 +249,7 @@ def figure_command(
         metavar="ID", help="The study's figure number, e.g. 6.1 or 7.4 (omit to list them).")] = None,
     db: DbOption = None,
     sweep: Annotated[Optional[list[str]], typer.Option(
-        "--sweep", help="Take the series only from these sweeps (repeat); default: any sweep that holds "
+        "--sweep", metavar="NAME", help="Take the series only from these sweeps (repeat); default: any sweep that holds "
                         "them (the same agent, environment and settings as the figure's presets).")] = None,
     allow_partial: Annotated[bool, typer.Option(
         "--allow-partial", help="Draw what exists when series, settings or runs are missing (with a warning).")] = False,
