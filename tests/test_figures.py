@@ -308,3 +308,18 @@ def test_four_panels_fill_two_columns(url):
     assert drawn.figure.get_size_inches()[0] == 7.0
     colours = [{l.get_gid(): l.get_color() for l in ax.lines if l.get_gid().startswith("mean:")} for ax in shown]
     assert all(c == colours[0] for c in colours) and len(set(colours[0].values())) == 2
+
+
+def test_a_series_keeps_its_look_whichever_others_are_missing(url):
+    db = SyntheticDB(url)
+    plant(db, "bimodal-qlearning", labels=["Actor-Expert", "NAF"])
+    db.engine.dispose()
+    partial = _means(_draw(url, "6.1", allow_partial=True).figure)
+    db = SyntheticDB(url)
+    plant(db, "bimodal-qlearning", "more", labels=["QT-Opt"])
+    db.engine.dispose()
+    fuller = _means(_draw(url, "6.1", allow_partial=True).figure)
+    for name in ("Actor-Expert", "NAF"):
+        assert (partial[name].get_color(), partial[name].get_marker(), partial[name].get_linestyle()) == \
+            (fuller[name].get_color(), fuller[name].get_marker(), fuller[name].get_linestyle())
+    assert partial["NAF"].get_color() == PALETTE[7]          # 6.1's eighth series, with or without the rest

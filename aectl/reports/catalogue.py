@@ -232,6 +232,7 @@ def draw_figure(engine: Engine, figure_id: str, *, sweeps: tuple[str, ...] = (),
         raise ReportError(f"figure {spec.id}: nothing to draw; " + gaps.message(partial=True).split(": ", 1)[1])
 
     title = f"Figure {spec.id}: {spec.title} ({scale}{', partial' if gaps else ''})"
+    order = [series.name for series in spec.series]      # colours in the catalogue's order
     warnings: list[str] = []
     if spec.kind == "curves":
         best = best_settings(scores).set_index(VARIANT_KEYS)
@@ -252,7 +253,7 @@ def draw_figure(engine: Engine, figure_id: str, *, sweeps: tuple[str, ...] = (),
             drawn.append((variant, row, curve.window))
             curves.append((variant, curve))
         per_run = {env: default_per_run_lines(env) for env in spec.envs}
-        figure = drawing.curves_figure(curves, per_run, styles=styles, title=title,
+        figure = drawing.curves_figure(curves, per_run, styles=styles, title=title, order=order,
                                        envs=[e for e in spec.envs if any(v.env == e for v in chosen)])
         made = [tables.curves_table(study, drawn)]
     else:
@@ -269,7 +270,8 @@ def draw_figure(engine: Engine, figure_id: str, *, sweeps: tuple[str, ...] = (),
         if not pieces:
             raise ReportError(f"figure {spec.id}: no series sweeps {', '.join(spec.params)}")
         sens = pd.concat(pieces, ignore_index=True)
-        figure = drawing.sensitivity_figure(sens, chosen, styles=styles, title=title, interval=interval)
+        figure = drawing.sensitivity_figure(sens, chosen, styles=styles, title=title, interval=interval,
+                                            order=order)
         made = tables.sensitivity_tables(sens, chosen, interval, reduce, scale)
     return DrawnFigure(spec, figure, made, gaps.items(), warnings, scale, gaps)
 

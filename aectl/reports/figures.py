@@ -60,10 +60,12 @@ def save_figure(figure: Figure, path: str | os.PathLike) -> Path:
     return path
 
 
-def looks_of(chosen: list[Variant], styles: dict | None = None) -> dict[str, styling.Look]:
-    """A look per series name (the same in every panel); ``styles`` maps a variant key to a line style."""
+def looks_of(chosen: list[Variant], styles: dict | None = None, order: list[str] | None = None) -> dict[str, styling.Look]:
+    """A look per series name (the same in every panel); ``styles`` maps a variant key to a line
+    style; ``order`` lists the names in the order looks are handed out (a figure's series order,
+    so a series keeps its colour whichever others are missing)."""
     fixed = {v.name: styles[v.key] for v in chosen if styles and v.key in styles}
-    return styling.series_looks([v.name for v in chosen], fixed)
+    return styling.series_looks(list(order or ()) + [v.name for v in chosen], fixed)
 
 
 def _grid(rows: int, cols: int, panel_height: float = PANEL_HEIGHT) -> tuple[Figure, np.ndarray]:
@@ -153,7 +155,8 @@ def _legend(figure: Figure, axes, note: str):
 
 # -- sensitivity ---------------------------------------------------------------------------------
 def sensitivity_figure(sens: pd.DataFrame, chosen: list[Variant], styles: dict | None = None,
-                       title: str | None = None, interval: Interval | None = None) -> Figure:
+                       title: str | None = None, interval: Interval | None = None,
+                       order: list[str] | None = None) -> Figure:
     """One panel per (env, parameter); per variant, score against value with error bars.
 
     The bars are the rows' ci_low/ci_high (score ± se by default, or a bootstrap interval; the
@@ -167,7 +170,7 @@ def sensitivity_figure(sens: pd.DataFrame, chosen: list[Variant], styles: dict |
     envs = list(dict.fromkeys(v.env for v in chosen if v.env in set(sens["env"])))
     panels = {env: sorted(sens.loc[sens["env"] == env, "panel"].unique(), key=_panel_order) for env in envs}
     figure, axes = _grid(len(envs), max(len(p) for p in panels.values()))
-    looks = looks_of(chosen, styles)
+    looks = looks_of(chosen, styles, order)
     diverged = False
     for r, env in enumerate(envs):
         for c in range(axes.shape[1]):
@@ -259,18 +262,19 @@ def _tick_label(value: Any, panel: str) -> str:
 
 # -- learning curves -----------------------------------------------------------------------------
 def curves_figure(curves: list[tuple[Variant, LearningCurve]], per_run_lines: dict[str, bool],
-                  styles: dict | None = None, title: str | None = None, envs: list[str] | None = None) -> Figure:
+                  styles: dict | None = None, title: str | None = None, envs: list[str] | None = None,
+                  order: list[str] | None = None) -> Figure:
     """One panel per env: each variant's mean curve, its band (± se or a bootstrap), optionally each run.
 
     Where every run is drawn (Bimodal) and there are many variants, overlaid runs would hide each
     other: one env then gets small multiples, a panel per variant with its runs faint and its mean
     dark, on shared axes, as the study draws its Bimodal figures. ``styles`` maps a variant key to a
     matplotlib line style that overrides styling's; ``envs`` fixes the panel order (default: as
-    the curves come); two panels share a row, three or four make a 2 x 2 grid. Artists' gids:
+    the curves come) and ``order`` the order series get their looks in; two panels share a row, three or four make a 2 x 2 grid. Artists' gids:
     ``mean:<name>``, ``se:<name>`` (the band), ``run:<name>:<seed>``, ``reference:<value>``.
     """
     envs = envs or list(dict.fromkeys(v.env for v, _ in curves))
-    looks = looks_of([v for v, _ in curves], styles)
+    looks = looks_of([v for v, _ in curves], styles, order)
     if len(envs) == 1 and per_run_lines.get(envs[0], False) and len(curves) >= SMALL_MULTIPLES_FROM:
         return _small_multiples(curves, envs[0], looks, title)
     columns = 1 if len(envs) == 1 else 2
@@ -284,6 +288,9 @@ def curves_figure(curves: list[tuple[Variant, LearningCurve]], per_run_lines: di
             label = f"{variant.name} ({_runs_note(curve)})" if len(envs) == 1 else variant.name
             _draw_curve(ax, variant, curve, looks[variant.name], per_run_lines.get(env, False), label)
         _references(ax, env)
+        steps = {int(step) for _, curve in mine for step in curve.steps}
+        if len(steps) == 1:                 # one evaluation (a smoke run): one tick, not a range around it
+            ax.set_xticks(sorted(steps))
         runs = "" if len(envs) == 1 else _runs_range(mine)
         ax.set_title(f"{env}{runs}{_smoothing(mine)}", fontsize=styling.FONT)
         _style_axes(ax, "Training steps", "Evaluation return")
