@@ -375,7 +375,7 @@ def test_many_bimodal_series_get_a_panel_each_and_few_share_one():
     many = [(variant(i), _synthetic_curve(i)) for i in range(7)]
     figure = curves_figure(many, {"Bimodal": True}, title="Figure X")
     shown = [ax for ax in figure.axes if ax.get_visible()]
-    assert len(shown) == 7 and len(figure.axes) == 10           # a 2 x 5 grid, three panels hidden
+    assert len(shown) == 7 and len(figure.axes) == 8            # a 2 x 4 grid, one panel hidden
     for ax, (v, curve) in zip(shown, many):                     # each panel: one variant, its runs and mean
         assert ax.get_title() == f"{v.name}\n(3 runs)"
         assert {line.get_gid() for line in ax.lines} == {f"mean:{v.name}", "reference:1.0", "reference:1.5"} | {

@@ -38,7 +38,7 @@ from aectl.reports.uncertainty import Interval
 FIGURE_FORMATS = (".png", ".pdf", ".svg")
 PANEL_HEIGHT = 2.3         # inches, of a panel in a one- or two-panel row
 SMALL_MULTIPLES_FROM = 5   # this many series with every run drawn: a panel per series, as the study draws them
-SMALL_MULTIPLES_COLUMNS = 5
+SMALL_MULTIPLES_COLUMNS = 5  # at most
 CHARS_PER_INCH = 17        # of 7-point text: where a title or note wraps, how many legend columns fit
 
 
@@ -299,8 +299,8 @@ def curves_figure(curves: list[tuple[Variant, LearningCurve]], per_run_lines: di
 
 
 def _small_multiples(curves, env: str, looks, title: str | None) -> Figure:
-    columns = min(SMALL_MULTIPLES_COLUMNS, len(curves))
-    rows = math.ceil(len(curves) / columns)
+    rows = math.ceil(len(curves) / SMALL_MULTIPLES_COLUMNS)
+    columns = math.ceil(len(curves) / rows)          # rows as full as they can be: 6 panels are 3 x 2
     figure = Figure(figsize=(styling.TWO_COLUMNS, 1.5 * rows + 1.0), layout="constrained")
     axes = figure.subplots(rows, columns, squeeze=False, sharex=True, sharey=True)
     for i, (ax, (variant, curve)) in enumerate(zip(axes.flat, curves)):
