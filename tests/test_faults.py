@@ -344,7 +344,7 @@ def test_checkpoints_of_failed_jobs_go_and_of_lost_jobs_stay(tmp_path, fake_runs
     for job_id in (failing, stolen):
         store.save(job_id, {"t": 5})
 
-    def failing_then_stolen(config, seed, should_stop=None, checkpoint=None):
+    def failing_then_stolen(config, seed, should_stop=None, checkpoint=None, **_):
         assert checkpoint.load() == {"t": 5}                           # handed the job's checkpoint
         if config.params["expert_lr"] == 1e-2:
             raise RuntimeError("boom")
