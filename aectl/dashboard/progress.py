@@ -29,10 +29,9 @@ def sweeps_overview(engine: Engine) -> dict[str, Any]:
         groups.setdefault(group["sweep"], []).append(group)
     sweeps = []
     for name, mine in groups.items():
-        totals = queue.state_counts(engine, name)
-        speed = queue.throughput(engine, name)
-        speed["eta_s"] = queue.eta_seconds(totals, speed["rate_per_h"])
-        snapshot = {"groups": mine, "totals": totals, "throughput": speed}
+        snapshot = read_status(engine, name)
+        totals, speed = snapshot["totals"], snapshot["throughput"]
+        speed["eta_s"] = snapshot["eta"]["eta_s"]  # the cost model's ETA, as `aectl status` prints it
         sweeps.append({"name": name, "groups": mine, "totals": totals, "jobs": sum(totals.values()),
                        "diverged": sum(g["diverged"] for g in mine), "throughput": speed,
                        "summary": summary_lines(snapshot, name), "failures": failure_messages(engine, name)})
