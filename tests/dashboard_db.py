@@ -2,8 +2,8 @@
 it, its jobs claimed and finished through the queue as a worker does, with synthetic results whose
 every number is known here.
 
-The sweep is named ``bimodal-qlearning`` (like the preset Figure 6.1 draws from) and holds two of
-that figure's series, Actor-Expert (a 2 x 2 grid) and QT-Opt (two values), with 4 seeds each; the
+The sweep holds part of the preset Figure 6.1 draws from (``bimodal-qlearning``), at
+``--train-steps 40``: two of that figure's series, Actor-Expert (a 2 x 2 grid) and QT-Opt (two values), with 4 seeds each; the
 study's Table A.1 has rows for both. Seeds 0-2 are claimed; seed 3 stays pending. Of the claimed:
 
     AE  actor_lr=1e-3 expert_lr=5e-2 seed 0   diverged (4 evaluations, then NaN)
@@ -46,9 +46,8 @@ env = "Bimodal"
 [experiments.params]
 actor_lr = [1e-3, 5e-3]
 expert_lr = [5e-2, 1e-1]
-[experiments.protocol]
-train_steps = {TRAIN_STEPS}
-eval_every = {EVAL_EVERY}
+architecture = "shared"
+num_components = 2
 
 [[experiments]]
 label = "QT-Opt"
@@ -56,9 +55,7 @@ agent = "qt_opt"
 env = "Bimodal"
 [experiments.params]
 expert_lr = [5e-2, 1e-1]
-[experiments.protocol]
-train_steps = {TRAIN_STEPS}
-eval_every = {EVAL_EVERY}
+num_components = 2
 """
 
 LEVELS = {("ae", 1e-3, 5e-2): 1.0, ("ae", 1e-3, 1e-1): 1.2, ("ae", 5e-3, 5e-2): 1.4, ("ae", 5e-3, 1e-1): 0.8,
@@ -102,7 +99,9 @@ def build(url: str, tmp_path) -> Built:
     path = tmp_path / "sweep.toml"
     path.write_text(SWEEP_FILE, encoding="utf-8")
     engine = make_engine(url)
-    sweeps.create_sweep(engine, sweeps.load_sweep(path))
+    # At a reduced --train-steps, as a user makes a smoke sweep: its configurations are those of the
+    # preset at that scale, so Figure 6.1 finds its two series here.
+    sweeps.create_sweep(engine, sweeps.load_sweep(path), train_steps=TRAIN_STEPS)
     running, done, diverged = [], {}, set()
     for _ in range(3 * len(LEVELS)):
         job = queue.claim(engine, WORKER)
