@@ -86,7 +86,7 @@ def test_upgrade_of_a_stored_version_1_database_keeps_its_data_and_the_new_schem
 
     upgraded = aectl("db", "upgrade", db=url)
     assert upgraded.returncode == 0, upgraded.stderr
-    assert "upgraded from schema 1 to 2: added column jobs.step" in upgraded.stdout
+    assert "upgraded from schema 1 to 2: added table diagnostics, column jobs.step" in upgraded.stdout
     again = aectl("db", "upgrade", db=url)
     assert again.returncode == 0 and "nothing to upgrade" in again.stdout       # idempotent
 
@@ -139,7 +139,8 @@ def test_upgrade_creates_any_table_of_the_metadata_the_database_lacks(url):
     try:
         engine = make_engine(url)
         done = migrations.upgrade(engine)
-        assert done.tables == ("upgrade_probe",) and done.columns == ("jobs.step",)
+        # diagnostics: the one table version 2 added, made by the same rule
+        assert set(done.tables) == {"upgrade_probe", "diagnostics"} and done.columns == ("jobs.step",)
         assert inspect(engine).has_table("upgrade_probe")
         assert not migrations.upgrade(engine).changed
         engine.dispose()

@@ -18,7 +18,7 @@ from pathlib import Path
 import pytest
 from sqlalchemy import create_engine, func, inspect, select
 
-from aectl.db import Base, Job, SchemaInfo, Sweep, init_schema, make_engine
+from aectl.db import SCHEMA_VERSION, Base, Job, SchemaInfo, Sweep, init_schema, make_engine
 from test_faults import BIMODAL
 
 AECTL = shutil.which("aectl") or str(Path(sys.executable).with_name("aectl"))
@@ -65,7 +65,7 @@ def test_concurrent_schema_creation_all_succeed_once(backend, tmp_path, request)
         assert errors == [], [str(error) for error in errors]
     tables, versions = schema_of(url)
     assert tables == set(Base.metadata.tables)
-    assert versions == [("schema_version", "1")]                 # recorded once, not once per creator
+    assert versions == [("schema_version", str(SCHEMA_VERSION))]  # recorded once, not once per creator
 
 
 @pytest.mark.postgres
