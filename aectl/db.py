@@ -160,11 +160,27 @@ def make_engine(url: str | None = None, *, read_only: bool = False) -> Engine:
         kwargs["connect_args"] = {"timeout": 60}
     try:
         engine = create_engine(url, **kwargs)
-    except Exception as error:  # a malformed URL or a missing driver
+    except ModuleNotFoundError as error:  # the URL names a driver this environment lacks
+        raise DatabaseError(_missing_driver(url, error.name or str(error))) from None
+    except Exception as error:  # a malformed URL
         raise DatabaseError(f"cannot use database URL {url!r}: {error}") from None
     if engine.dialect.name == "sqlite":
         _configure_sqlite(engine, read_only)
     return engine
+
+
+# The PostgreSQL driver aectl is tested with, and the extra that installs it.
+POSTGRES_EXTRA = "pip install 'aectl[postgres]' (in a clone: pip install -e '.[postgres]')"
+
+
+def _missing_driver(url: str, module: str) -> str:
+    shown = url.split("://", 1)[0] + "://..."
+    if module.split(".")[0] == "psycopg":
+        return f"{shown} needs the PostgreSQL driver psycopg, which is not installed: {POSTGRES_EXTRA}"
+    if module.split(".")[0] == "psycopg2":
+        return (f"{shown} asks for the driver psycopg2, which is not installed; aectl uses psycopg: "
+                f"write the URL as postgresql+psycopg://... and {POSTGRES_EXTRA}")
+    return f"{shown} needs the Python module {module}, which is not installed"
 
 
 def _configure_sqlite(engine: Engine, read_only: bool) -> None:

@@ -129,8 +129,14 @@ def resolve_source(source: str | Path) -> tuple[Path, str]:
         return preset, f"{source}.toml"
     if path.suffix == ".toml" or "/" in str(source):
         raise SweepError(f"{source}: no such file")
-    raise SweepError(f"{source!r} is neither a sweep file nor a preset (presets: "
-                     f"{', '.join(preset_names())})")
+    names = preset_names()
+    # Case first (Bimodal-AE), then spelling (bimodl-ae): the nearest preset is what was meant.
+    close = [n for n in names if n.lower() == str(source).lower()] or difflib.get_close_matches(
+        str(source).lower(), names, n=1, cutoff=0.6)
+    if close:
+        raise SweepError(f"{source!r} is neither a sweep file nor a preset; did you mean {close[0]}? "
+                         "(`aectl sweep list --presets` lists them all)")
+    raise SweepError(f"{source!r} is neither a sweep file nor a preset (presets: {', '.join(names)})")
 
 
 def load_sweep(source: str | Path) -> SweepSpec:

@@ -334,7 +334,7 @@ def test_status_shows_throughput_and_eta(tmp_path):
     lines = shown.stdout.splitlines()
     assert "throughput: 2 jobs finished in the last 10 min, 3 in the last hour (12 jobs/h)" in lines
     assert "ETA: 5m00s for 1 job pending or running at that rate" in lines
-    assert "SECONDS (3) is the refresh interval of --watch" in _one_line_error(aectl("status", "3", db=url))
+    assert "`aectl status` got an argument it does not take: '3'" in _one_line_error(aectl("status", "3", db=url))
 
 
 def test_status_watch_refreshes_until_ctrl_c(tmp_path):

@@ -15,6 +15,34 @@ DbOption = Annotated[Optional[str], typer.Option(
     help="SQLAlchemy database URL (default: sqlite:///aectl.db in the working directory).")]
 
 
+def _canonical(value, known):
+    """``value`` as the name in ``known()`` it means, ignoring case (bimodal -> Bimodal); a name
+    that matches none, or several, stays as typed, for the command to report."""
+    if not value:
+        return value
+    if isinstance(value, (list, tuple)):
+        return [_canonical(one, known) for one in value]
+    names = list(known())
+    if value in names:
+        return value
+    matches = [name for name in names if name.lower() == value.lower()]
+    return matches[0] if len(matches) == 1 else value
+
+
+def env_name(value):
+    """An --env option's callback: the environment's short name in its own spelling."""
+    from envs.factory import ENVIRONMENTS
+
+    return _canonical(value, lambda: ENVIRONMENTS)
+
+
+def agent_name(value):
+    """An --agent option's callback: the agent's key in its own spelling."""
+    from agents.registry import agent_keys
+
+    return _canonical(value, agent_keys)
+
+
 class UserError(ValueError):
     """Anything a user got wrong that a command detects itself."""
 

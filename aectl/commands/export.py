@@ -7,18 +7,18 @@ from typing import Annotated, Optional
 
 import typer
 
-from aectl.commands.common import DbOption, UserError, user_errors
+from aectl.commands.common import DbOption, UserError, env_name, user_errors
 
 
 def export_command(
     out: Annotated[str, typer.Argument(metavar="DIR", help="Directory to write runs, evaluations and episodes into.")],
     db: DbOption = None,
     sweep: Annotated[Optional[str], typer.Option("--sweep", help="Only this sweep (default: every sweep).")] = None,
-    env: Annotated[Optional[str], typer.Option("--env", help="Only this environment.")] = None,
+    env: Annotated[Optional[str], typer.Option("--env", callback=env_name, help="Only this environment.")] = None,
     label: Annotated[Optional[list[str]], typer.Option("--label", help="Only this variant; repeat for several.")] = None,
-    fmt: Annotated[str, typer.Option("--format", help="csv or parquet.")] = "csv",
+    fmt: Annotated[str, typer.Option("--format", metavar="csv|parquet", help="csv or parquet.")] = "csv",
     table: Annotated[Optional[list[str]], typer.Option(
-        "--table", help="Only this table: runs, evaluations or episodes; repeat for several (default: all).")] = None,
+        "--table", metavar="runs|evaluations|episodes", help="Only this table: runs, evaluations or episodes; repeat for several (default: all).")] = None,
 ) -> None:
     """Write finished runs as flat tables: DIR/runs, DIR/evaluations and DIR/episodes (.csv or .parquet).
 

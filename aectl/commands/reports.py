@@ -13,7 +13,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from aectl.commands.common import DbOption, UserError, user_errors
+from aectl.commands.common import DbOption, UserError, env_name, user_errors
 
 report_app = typer.Typer(
     name="report",
@@ -23,18 +23,19 @@ report_app = typer.Typer(
 )
 
 SweepOption = Annotated[Optional[str], typer.Option("--sweep", help="Only this sweep (default: every sweep).")]
-EnvOption = Annotated[Optional[str], typer.Option("--env", help="Only this environment, e.g. Bimodal.")]
+EnvOption = Annotated[Optional[str], typer.Option("--env", callback=env_name,
+                                                  help="Only this environment, e.g. Bimodal.")]
 LabelOption = Annotated[Optional[list[str]], typer.Option(
     "--label", help="Only variants with this label; repeat for several.")]
 FormatOption = Annotated[str, typer.Option(
-    "--format", help="How to print the numbers: table (terminal), md, latex or csv.")]
+    "--format", metavar="table|md|latex|csv", help="How to print the numbers: table (terminal), md, latex or csv.")]
 CiOption = Annotated[str, typer.Option(
-    "--ci", help="Uncertainty drawn and printed: se (standard error over runs, the study's) or "
+    "--ci", metavar="se|bootstrap[:LEVEL]", help="Uncertainty drawn and printed: se (standard error over runs, the study's) or "
                  "bootstrap[:LEVEL] (a percentile bootstrap over runs, e.g. bootstrap:0.95).")]
 ResamplesOption = Annotated[int, typer.Option("--resamples", help="Bootstrap resamples.")]
 SeedOption = Annotated[int, typer.Option("--seed", help="Seed of the bootstrap (same seed, same intervals).")]
 ReduceOption = Annotated[str, typer.Option(
-    "--reduce", help="best: for each value, the best over the other swept parameters (the study's); "
+    "--reduce", metavar="best|slice", help="best: for each value, the best over the other swept parameters (the study's); "
                      "slice: the other swept parameters held at the overall best setting.")]
 
 
@@ -189,7 +190,7 @@ def best_params_command(
     env: EnvOption = None,
     label: LabelOption = None,
     fmt: Annotated[str, typer.Option(
-        "--format", help="table (terminal), md, latex, csv or json.")] = "table",
+        "--format", metavar="table|md|latex|csv|json", help="table (terminal), md, latex, csv or json.")] = "table",
     compare: Annotated[bool, typer.Option(
         "--compare", help="Show the study's best settings (Tables A.1 to A.5) beside ours and mark agreement.")] = False,
     bootstrap: Annotated[int, typer.Option(

@@ -30,10 +30,7 @@ def slurm(
 ) -> None:
     """Write an sbatch job-array script whose tasks run `aectl worker` until the queue is empty.
 
-    Each task execs the worker with --max-time a few minutes short of --time, and Slurm sends it
-    SIGTERM 120 s before the limit (and on pre-emption or scancel): the worker then puts its unfinished
-    job back in the queue and exits 0, so resubmitting the same script picks up where it stopped.
-    Use PostgreSQL for arrays spread over several nodes; SQLite is safe on one node only.
+    Each task execs the worker with --max-time a few minutes short of --time, and Slurm sends it SIGTERM 120 s before the limit (and on pre-emption or scancel): the worker then puts its unfinished job back in the queue and exits 0, so resubmitting the same script picks up where it stopped. Use PostgreSQL for arrays spread over several nodes; SQLite is safe on one node only.
 
     Example: aectl slurm --sweep bimodal-ae --array 20 --account def-someprof --db postgresql+psycopg://me@dbhost/aectl --submit
     """

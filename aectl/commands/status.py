@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import datetime
 import json
+import math
 import signal
 import sys
 import time
@@ -14,37 +15,32 @@ import typer
 from aectl.commands.common import DbOption, UserError, user_errors
 
 COLUMNS = ("pending", "running", "done", "failed", "diverged")
-DEFAULT_WATCH_S = 2.0
 
 
 def status(
-    seconds: Annotated[Optional[float], typer.Argument(metavar="SECONDS", show_default=False,
-                                                       help=f"with --watch: seconds between refreshes (default {DEFAULT_WATCH_S:g})")] = None,
     sweep: Annotated[Optional[str], typer.Option("--sweep", help="only this sweep")] = None,
-    watch: Annotated[bool, typer.Option("--watch", help="refresh until Ctrl-C (live on a terminal, a new printout otherwise)")] = False,
+    watch: Annotated[Optional[float], typer.Option(
+        "--watch", metavar="SECONDS", show_default=False,
+        help="refresh every SECONDS until Ctrl-C (live on a terminal, a new printout otherwise)")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="print the counts as JSON, for scripts")] = False,
     db: DbOption = None,
 ) -> None:
-    """Job counts by state per sweep, label (agent) and environment, how many runs diverged,
-    jobs finished in the last 10 minutes and hour, and the time left at that rate.
+    """Job counts by state per sweep, label (agent) and environment, how many runs diverged, jobs finished in the last 10 minutes and hour, and the time left at that rate.
 
     Example: aectl status --sweep bimodal-ae --watch 5
     """
     from aectl import queue
 
     with user_errors():
-        if seconds is not None and not watch:
-            raise UserError(f"SECONDS ({seconds:g}) is the refresh interval of --watch; add --watch")
-        if watch and as_json:
+        if watch is not None and not (math.isfinite(watch) and watch > 0):
+            raise UserError(f"--watch takes a positive number of seconds between refreshes, got {watch:g}")
+        if watch is not None and as_json:
             raise UserError("--watch and --json do not go together; poll `aectl status --json` instead")
-        interval = DEFAULT_WATCH_S if seconds is None else seconds
-        if interval <= 0:
-            raise UserError(f"the --watch interval must be positive, got {interval:g}")
         engine = queue.open_queue(db, read_only=True)
         if sweep is not None and not queue.sweep_exists(engine, sweep):
             raise UserError(f"no sweep named {sweep!r} in this database (see `aectl sweep list`)")
-        if watch:
-            _watch(engine, sweep, interval)
+        if watch is not None:
+            _watch(engine, sweep, watch)
             return
         snapshot = read_status(engine, sweep)
     if as_json:

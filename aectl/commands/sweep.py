@@ -31,9 +31,7 @@ def create(
 ) -> None:
     """Expand a sweep into configurations and queue one job per (configuration, seed).
 
-    Creating the same sweep again adds nothing; more grid values or runs add only the new jobs.
-    --runs, --train-steps and --grid-stride make a reduced scale, recorded with the sweep and
-    printed on every report made from it.
+    Creating the same sweep again adds nothing; more grid values or runs add only the new jobs. --runs, --train-steps and --grid-stride make a reduced scale, recorded with the sweep and printed on every report made from it.
 
     Example: aectl sweep create bimodal-ae --runs 2 --train-steps 100 --grid-stride 2 --name bimodal-ae-smoke
     """
@@ -105,8 +103,7 @@ def list_(
     procs: ProcsOption = 2,
     db: DbOption = None,
 ) -> None:
-    """List the sweeps in the database (or, with --presets, the presets that come with aectl, with
-    their size and estimated cost on this machine).
+    """List the sweeps in the database (or, with --presets, the presets that come with aectl, with their size and estimated cost on this machine).
 
     Example: aectl sweep list --presets --procs 2
     """
