@@ -8,7 +8,6 @@ what the option takes and what it got instead, the way it reports every other us
 from __future__ import annotations
 
 import difflib
-import re
 import typing
 from typing import Any, Sequence
 
@@ -37,8 +36,8 @@ def describe(error: UsageError, args: Sequence[str]) -> str:
         return (f"{where} has no command {name!r}"
                 + (f"; did you mean `{ctx.command_path} {guess[0]}`?" if guess else f"; commands: {', '.join(commands)}"))
     if message.startswith("Got unexpected extra argument"):
-        extra = re.search(r"\(([^()]*)\)$", message)
-        return f"{where} got an argument it does not take: {extra.group(1) if extra else ''!r}{see}"
+        extra = message.split("(", 1)[1].removeprefix("s) (").removesuffix(")")
+        return f"{where} got an argument it does not take: {extra!r}{see}"
     if message == "Missing command.":
         return f"{where} needs a command{see}"
     return f"{message}{see}"
