@@ -33,8 +33,8 @@ def describe(error: UsageError, args: Sequence[str]) -> str:
         name = message.split("'")[1] if "'" in message else message
         commands = list(ctx.command.list_commands(ctx)) if ctx is not None else []
         guess = difflib.get_close_matches(name, commands, n=1)
-        return (f"{where} has no command {name!r}"
-                + (f"; did you mean `{ctx.command_path} {guess[0]}`?" if guess else f"; commands: {', '.join(commands)}"))
+        hint = f"did you mean `{ctx.command_path} {guess[0]}`?" if guess else f"commands: {', '.join(commands)}"
+        return f"{where} has no command {name!r}; {hint}"
     if message.startswith("Got unexpected extra argument"):
         extra = message.split("(", 1)[1].removeprefix("s) (").removesuffix(")")
         return f"{where} got an argument it does not take: {extra!r}{see}"
