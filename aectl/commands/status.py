@@ -26,7 +26,7 @@ def status(
     as_json: Annotated[bool, typer.Option("--json", help="print the counts as JSON, for scripts")] = False,
     db: DbOption = None,
 ) -> None:
-    """Job counts by state per sweep, label (agent) and environment, how many runs diverged, jobs finished in the last 10 minutes and hour, and the time left at that rate.
+    """Job counts by state per sweep, label (agent) and environment, how many runs diverged, each running job with its step and ETA, jobs finished in the last 10 minutes and hour, and the time left (pending jobs weighed by the cost model).
 
     Example: aectl status --sweep bimodal-ae --watch 5
     """
