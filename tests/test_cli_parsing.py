@@ -52,7 +52,8 @@ def test_version_prints_the_package_version(cli):
 
 def test_commands_are_listed_in_workflow_order(cli):
     listed = re.findall(r"^│ (\S+) ", cli("--help").stdout.split("Commands")[1], flags=re.M)
-    assert listed[:9] == ["sweep", "worker", "status", "report", "best-params", "export", "retry", "slurm", "db"]
+    assert listed == ["sweep", "worker", "status", "dashboard", "report", "best-params", "export", "retry",
+                      "slurm", "db"]
     known = [name for name in WORKFLOW_ORDER if name in listed]
     assert listed[:len(known)] == known       # any command outside the workflow comes after it
 
