@@ -15,11 +15,13 @@ Three parts live here:
   accelerations), so restoring ``qpos``/``qvel`` drifts by about 1e-4 within a few hundred steps.
 - ``CheckpointStore``: one file per job, ``<job_id>.pt``, in a directory beside the database,
   written atomically (a temporary file, then ``os.replace``), so a reader sees the old checkpoint or
-  the new one, never half of one.
+  the new one, never half of one. Temporary files a killed writer left behind are removed.
 - ``JobCheckpoint``: what the runner is given: ``load()``, ``save(state)`` and ``due()``, the
   interval policy (every ``every_s`` seconds of wall time; the runner also saves on a requested stop).
 
-A checkpoint file is a pickle (``torch.save``): load only checkpoints aectl wrote.
+A checkpoint file holds data only (aectl/plain_state.py) and is read with
+``torch.load(weights_only=True)``, which builds tensors, containers, strings and numbers and refuses
+anything else: loading a crafted file cannot run code (docs/checkpoints.md).
 """
 
 from __future__ import annotations
@@ -28,6 +30,8 @@ import copy
 import logging
 import os
 import pickle
+import re
+import socket
 import sys
 import time
 import uuid
@@ -46,6 +50,11 @@ DEFAULT_INTERVAL_S = 600.0
 CHECKPOINTS_ENV = "AECTL_CHECKPOINTS"
 FALLBACK_DIR = "aectl-checkpoints"
 SUFFIX = ".pt"
+TMP_SUFFIX = ".tmp"
+# A temporary file no one has written to for this long belongs to a save that will never finish
+# (a save writes continuously, seconds for the largest checkpoint).
+STALE_TMP_S = 3600.0
+_HOST = socket.gethostname()
 
 
 # -- environments ----------------------------------------------------------------------------------
@@ -91,7 +100,9 @@ def env_state(env: "gym.Env") -> dict:
     }
     data = _mujoco_data(base)
     if data is not None:
-        state["mujoco"] = pickle.dumps(data)
+        # MuJoCo's own binary image of the whole MjData (the bytes its pickle support carries),
+        # rebuilt by MuJoCo's parser on load: data, never a pickle.
+        state["mujoco"] = data.__getstate__()
     return state
 
 
@@ -112,7 +123,9 @@ def load_env_state(env: "gym.Env", state: dict) -> None:
         import mujoco
 
         base = env.unwrapped
-        mujoco.mj_copyData(base.data, base.model, pickle.loads(state["mujoco"]))
+        saved = mujoco.MjData.__new__(mujoco.MjData)
+        saved.__setstate__(bytes(state["mujoco"]))
+        mujoco.mj_copyData(base.data, base.model, saved)
 
 
 class CheckpointMismatch(ValueError):
@@ -160,30 +173,52 @@ class CheckpointStore:
         return self.directory / f"{int(job_id)}{SUFFIX}"
 
     def load(self, job_id: int) -> dict | None:
-        """The job's last checkpoint, or None if it has none or it cannot be read (then it starts over)."""
+        """The job's last checkpoint, or None if it has none or it cannot be read (then it starts over).
+
+        Read as data only: a file that would need code to rebuild its objects is refused, never run.
+        """
         import torch
 
+        from aectl.plain_state import from_plain
+
+        self.remove_stale_temporaries(job_id)
         path = self.path(job_id)
         try:
             with open(path, "rb") as file:
-                return torch.load(file, map_location="cpu", weights_only=False)
+                return from_plain(torch.load(file, map_location="cpu", weights_only=True))
         except FileNotFoundError:
             return None
-        except Exception as error:  # unreadable: starting over is always correct, only slower
-            log.warning("ignoring unreadable checkpoint %s (%s); the job starts from step 0", path, error)
+        except pickle.UnpicklingError as error:
+            found = re.search(r"Unsupported global: GLOBAL (\S+)", str(error))
+            if found is None:
+                return self._unreadable(path, error)
+            log.warning("refusing checkpoint %s: it asks to run %s, which a checkpoint of aectl never "
+                        "does (not loaded); the job starts from step 0", path, found.group(1))
             return None
+        except Exception as error:  # unreadable: starting over is always correct, only slower
+            return self._unreadable(path, error)
+
+    @staticmethod
+    def _unreadable(path: Path, error: Exception) -> None:
+        first = (str(error).splitlines() or [""])[0]
+        log.warning("ignoring unreadable checkpoint %s (%s: %s); the job starts from step 0",
+                    path, type(error).__name__, first)
 
     def save(self, job_id: int, state: dict) -> Path:
         """Write the checkpoint to a private temporary file, flush it to disk, then rename it over the old one."""
         import torch
 
+        from aectl.plain_state import to_plain
+
+        plain = to_plain(state)  # before any file exists: a state that is not data fails here
         self.directory.mkdir(parents=True, exist_ok=True)
         path = self.path(job_id)
         # A unique name: a worker whose lease expired may still be writing the same job's checkpoint.
-        tmp = self.directory / f".{path.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}.tmp"
+        # The host and pid in it tell a later worker whether the writer is still alive.
+        tmp = self.directory / f".{path.name}.{_HOST}.{os.getpid()}.{uuid.uuid4().hex[:8]}{TMP_SUFFIX}"
         try:
             with open(tmp, "wb") as file:
-                torch.save(state, file)
+                torch.save(plain, file)
                 file.flush()
                 os.fsync(file.fileno())
             os.replace(tmp, path)
@@ -195,10 +230,55 @@ class CheckpointStore:
     def remove(self, job_id: int) -> None:
         """Forget a finished job's checkpoint (nothing happens if it has none)."""
         self.path(job_id).unlink(missing_ok=True)
+        self.remove_stale_temporaries(job_id)
+
+    def remove_stale_temporaries(self, job_id: int | None = None) -> int:
+        """Delete the temporary files of saves that will never finish (of one job, or of all); returns
+        how many. A writer killed mid-save (SIGKILL, a node failure) leaves its temporary file behind,
+        as large as a checkpoint (about 900 MB for Ant). One is stale when its writer ran on this host
+        and is gone, or, wherever it ran, when nothing has written to it for STALE_TMP_S."""
+        pattern = f".{int(job_id)}{SUFFIX}.*{TMP_SUFFIX}" if job_id is not None else f".*{SUFFIX}.*{TMP_SUFFIX}"
+        removed = 0
+        try:
+            candidates = list(self.directory.glob(pattern))
+        except OSError:
+            return 0
+        for tmp in candidates:
+            if _is_stale(tmp):
+                try:
+                    tmp.unlink()
+                    removed += 1
+                except FileNotFoundError:  # another worker removed it first
+                    pass
+                except OSError as error:
+                    log.warning("could not remove the stale temporary checkpoint %s (%s)", tmp, error)
+        return removed
 
     def job(self, job_id: int, every_s: float | None = DEFAULT_INTERVAL_S,
             may_save: Callable[[], bool] | None = None) -> "JobCheckpoint":
         return JobCheckpoint(self, job_id, every_s, may_save=may_save)
+
+
+def _is_stale(tmp: Path) -> bool:
+    # Name: .<job>.pt.<host>.<pid>.<random>.tmp (hosts may contain dots; the pid never does).
+    parts = tmp.name[:-len(TMP_SUFFIX)].split(".")
+    host, pid = ".".join(parts[3:-2]), parts[-2] if len(parts) >= 6 else ""
+    if host == _HOST and pid.isdigit() and int(pid) != os.getpid() and not _alive(int(pid)):
+        return True
+    try:
+        return time.time() - tmp.stat().st_mtime > STALE_TMP_S
+    except FileNotFoundError:
+        return False
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's process
+        return True
+    return True
 
 
 class JobCheckpoint:

@@ -13,12 +13,14 @@ import functools
 import hashlib
 import itertools
 import json
+import math
 from typing import Any
 
 from agents.base import IncompatibleEnvironment
 from agents.params import ParamError, evaluation_choices, parse_params
 from agents.registry import UnknownAgent, get_agent
-from envs.factory import UnknownEnvironment, make_env, resolve
+from envs.checks import probe
+from envs.factory import UnknownEnvironment, resolve
 
 
 class ConfigError(ValueError):
@@ -42,24 +44,40 @@ PROTOCOL_DEFAULTS = {"train_steps": 10_000, "eval_every": 100, "eval_episodes": 
                      "batch_size": 32, "buffer_size": 1_000_000}
 
 
+# The largest value of each protocol setting: beyond these a run cannot end in any useful time, or
+# allocates more than a machine has (evaluation episodes are built side by side; the replay buffer is
+# allocated whole, up to the training length).
+PROTOCOL_LIMITS = {"train_steps": 10**9, "eval_every": 10**9, "eval_episodes": 10_000,
+                   "batch_size": 100_000, "buffer_size": 10**8}
+
+
+def protocol_setting(key: str, value: Any) -> int:
+    """One protocol setting checked on its own: a known key, a whole number from 1 to its limit."""
+    if key not in PROTOCOL_DEFAULTS:
+        raise ConfigError(f"unknown protocol setting {key!r} (known: {', '.join(PROTOCOL_DEFAULTS)})")
+    if (isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value)
+            or int(value) != value or value < 1):
+        raise ConfigError(f"protocol setting {key} must be a positive integer, got {value!r}")
+    if value > PROTOCOL_LIMITS[key]:
+        raise ConfigError(f"protocol setting {key} must be at most {PROTOCOL_LIMITS[key]:,}, got {value!r}")
+    return int(value)
+
+
 def protocol_for(env: str, overrides: dict[str, Any] | None = None) -> dict[str, int]:
     protocol = {**PROTOCOL_DEFAULTS, **ENV_PROTOCOLS.get(env, {})}
     for key, value in (overrides or {}).items():
-        if key not in PROTOCOL_DEFAULTS:
-            raise ConfigError(f"unknown protocol setting {key!r} (known: {', '.join(PROTOCOL_DEFAULTS)})")
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or int(value) != value or value < 1:
-            raise ConfigError(f"protocol setting {key} must be a positive integer, got {value!r}")
-        protocol[key] = int(value)
+        protocol[key] = protocol_setting(key, value)
+    if protocol["batch_size"] >= protocol["train_steps"]:
+        # Updates start once the buffer holds more than one batch: such a run would never train.
+        raise ConfigError(f"protocol batch_size ({protocol['batch_size']}) must be smaller than train_steps "
+                          f"({protocol['train_steps']}), or the run never makes an update")
     return protocol
 
 
 @functools.lru_cache(maxsize=64)
 def _spaces(env: str, env_id: str, env_kwargs_json: str):
-    environment = make_env(env, env_id=env_id, **json.loads(env_kwargs_json))
-    try:
-        return environment.observation_space, environment.action_space
-    finally:
-        environment.close()
+    """Once per distinct environment: built, reset and stepped (envs/checks.py), then its spaces."""
+    return probe(env, env_id, json.loads(env_kwargs_json))
 
 
 @dataclasses.dataclass(frozen=True)

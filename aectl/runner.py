@@ -56,7 +56,20 @@ log = logging.getLogger(__name__)
 
 
 class RunInterrupted(Exception):
-    """The caller asked the run to stop (a signal reached the worker) before it finished."""
+    """The caller asked the run to stop (a signal reached the worker) before it finished.
+
+    ``saved``: whether the run's state was handed to its checkpoint as it stopped. A stop between two
+    steps saves; a stop in the middle of an evaluation does not (the state there is half a step), and
+    the job resumes from its last periodic checkpoint.
+    """
+
+    def __init__(self, message: str, saved: bool = True):
+        super().__init__(message)
+        self.saved = saved
+
+
+class EvaluationStopped(Exception):
+    """An evaluation episode was cut short because the run was asked to stop."""
 
 
 @dataclasses.dataclass
@@ -143,12 +156,12 @@ class Evaluator:
         action_seed = int(np.random.SeedSequence([seed, EVAL_ACTION_STREAM]).generate_state(1)[0])
         self.action_rng = torch.Generator().manual_seed(action_seed).get_state()
 
-    def __call__(self, agent: Agent) -> tuple[float, float]:
+    def __call__(self, agent: Agent, should_stop: Callable[[], bool] | None = None) -> tuple[float, float]:
         seeds, self.seeds = self.seeds, [None] * len(self.seeds)
         training_rng = torch.get_rng_state()
         torch.set_rng_state(self.action_rng)
         try:
-            returns = self.episodes.run(agent.greedy, seeds)
+            returns = self.episodes.run(agent.greedy, seeds, should_stop)
         finally:
             self.action_rng = torch.get_rng_state()
             torch.set_rng_state(training_rng)
@@ -181,17 +194,25 @@ def _greedy_actions(greedy: Greedy, obs: np.ndarray) -> np.ndarray:
 
 
 class GymEpisodes:
-    """Any environment: one gymnasium environment per episode, stepped one by one."""
+    """Any environment: one gymnasium environment per episode, stepped one by one.
+
+    The only evaluation whose length the environment decides (a MuJoCo episode is up to 1,000 steps,
+    another gymnasium environment's may be longer): ``should_stop`` is polled at every step, so a
+    signal ends the run within one step here too.
+    """
 
     def __init__(self, config: RunConfig, n: int):
         self.envs = [make_env(config.env, env_id=config.env_id, **config.env_kwargs) for _ in range(n)]
 
-    def run(self, greedy: Greedy, seeds: list[int | None]) -> np.ndarray:
+    def run(self, greedy: Greedy, seeds: list[int | None],
+            should_stop: Callable[[], bool] | None = None) -> np.ndarray:
         observations = [env.reset(seed=seed)[0] for env, seed in zip(self.envs, seeds)]
         returns = np.zeros(len(self.envs))
         active = list(range(len(self.envs)))
         obs = np.asarray(observations, dtype=np.float32)
         while active:
+            if should_stop is not None and should_stop():
+                raise EvaluationStopped()
             actions = _greedy_actions(greedy, obs[active])
             still_active = []
             for action, i in zip(actions, active):
@@ -246,7 +267,7 @@ class BimodalEpisodes(SeededEpisodes):
         self.low, self.high = low, high
         self.obs = np.zeros((n, 1), dtype=np.float32)
 
-    def run(self, greedy: Greedy, seeds: list[int | None]) -> np.ndarray:
+    def run(self, greedy: Greedy, seeds: list[int | None], should_stop=None) -> np.ndarray:
         for i, seed in enumerate(seeds):
             if seed is not None:  # reset draws nothing, but the generator is part of the state
                 self.generators[i] = seeding.np_random(seed)[0]
@@ -265,8 +286,8 @@ class PendulumEpisodes(SeededEpisodes):
         self.pendulums = VectorPendulum(n)
         self.pendulums.generators = self.generators
 
-    def run(self, greedy: Greedy, seeds: list[int | None]) -> np.ndarray:
-        obs = self.pendulums.reset(seeds)
+    def run(self, greedy: Greedy, seeds: list[int | None], should_stop=None) -> np.ndarray:
+        obs = self.pendulums.reset(seeds)  # 200 steps, Pendulum's own time limit
         returns = np.zeros(len(seeds))
         done = False
         while not done:
@@ -344,6 +365,7 @@ class Run:
         self.obs: np.ndarray | None = None
         self.episode_return, self.episode_length = 0.0, 0
         self.earlier_wall_time = 0.0   # seconds spent before the last resume
+        self.should_stop: Callable[[], bool] | None = None  # polled inside evaluations too (train)
 
     @property
     def result(self) -> RunResult:
@@ -374,7 +396,7 @@ class Run:
         for member in self.live():
             try:
                 with self.agent.evaluating_as(member.params):
-                    mean, std = member.evaluate(self.agent)
+                    mean, std = member.evaluate(self.agent, self.should_stop)
             except Diverged:
                 member.result.diverged = True
                 continue
@@ -430,7 +452,9 @@ class Run:
               checkpoint: Checkpoint | None = None) -> RunResult:
         """Run to the end and return ``config``'s result (``results``: every variant's);
         ``should_stop`` is polled before every step (then the state is saved to ``checkpoint``, if
-        given, and RunInterrupted raised), ``checkpoint.due()`` after every step."""
+        given, and RunInterrupted raised), ``checkpoint.due()`` after every step, and inside an
+        evaluation at every step of its episodes (then RunInterrupted is raised with nothing saved)."""
+        self.should_stop = should_stop
         try:
             if not self.started:
                 self.begin()
@@ -442,6 +466,8 @@ class Run:
                 self.step()
                 if checkpoint is not None and not self.finished and checkpoint.due():
                     checkpoint.save(self.state_dict())
+        except EvaluationStopped:
+            raise RunInterrupted(f"stopped during the evaluation at step {self.t}", saved=False) from None
         except Diverged:
             self.diverge()
         except (RuntimeError, ValueError):

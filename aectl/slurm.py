@@ -29,6 +29,9 @@ SIGNAL_LEAD_S = 120          # Slurm warns the batch shell this long before the 
 MAX_MARGIN_S = 300           # the worker stops this long before the limit (less for short limits)
 OUTPUT_PATTERN = "aectl-%A_%a.out"   # %A: the array's job id, %a: the task index
 _MEMORY = re.compile(r"^\d+[KMGT]?$")
+# A line break (or any other control character) in a value would end the line it is written on and
+# put whatever follows on a line of its own, where the shell runs it: such values are refused.
+_CONTROL = re.compile(r"[\x00-\x1f\x7f]")
 
 
 class SlurmError(ValueError):
@@ -116,6 +119,22 @@ class ArrayOptions:
         for option in self.sbatch_options:
             if not option.startswith("--"):
                 raise SlurmError(f"bad sbatch option {option!r}: write it as --name=value")
+        for label, value in self.script_values():
+            if _CONTROL.search(value):
+                raise SlurmError(f"{label} {value!r} holds a line break or another control character, "
+                                 "which cannot be written into a batch script safely")
+
+    def script_values(self) -> list[tuple[str, str]]:
+        """Every value of these options that is written into the script, with the option it came from."""
+        values = [("--db", self.db_url), ("--sweep", self.sweep), ("--time", self.time),
+                  ("--account", self.account), ("--mem-per-cpu", self.mem_per_cpu),
+                  ("--job-name", self.job_name), ("the output pattern", self.output),
+                  ("the working directory", self.chdir or os.getcwd()),
+                  ("the aectl executable", self.aectl),
+                  (f"${CHECKPOINTS_ENV}", os.environ.get(CHECKPOINTS_ENV))]
+        values += [("--setup", line) for line in self.setup]
+        values += [("--sbatch-option", option) for option in self.sbatch_options]
+        return [(label, value) for label, value in values if value is not None]
 
     @property
     def procs(self) -> int:
@@ -178,21 +197,26 @@ def render_script(options: ArrayOptions, invocation: str = "aectl slurm") -> str
     checkpoints = Path(workdir, checkpoint_dir(db_url)).resolve()
     lines = [
         "#!/bin/bash",
-        f"# Written by `{invocation}` on {datetime.datetime.now():%Y-%m-%d %H:%M}.",
+        f"# Written by `{_CONTROL.sub('?', invocation)}` on {datetime.datetime.now():%Y-%m-%d %H:%M}.",
         f"# {options.array} array task(s); each runs one aectl worker ({options.procs} process(es)) that",
         "# claims jobs until the queue is empty, stops itself before the time limit, and on SIGTERM",
         "# (pre-emption, scancel, the warning signal below) puts its unfinished job back in the queue.",
     ]
     if sqlite_warning(options):
         lines += ["#", "# WARNING: " + SQLITE_WARNING[0], *("#   " + line for line in SQLITE_WARNING[1:])]
-    lines += [f"#SBATCH {key}={value}" if value else f"#SBATCH {key}" for key, value in directives(options)]
+    # sbatch reads a directive's value as the shell would a word: quoted where it needs to be.
+    lines += [f"#SBATCH {key}={shlex.quote(value)}" if value else f"#SBATCH {key}"
+              for key, value in directives(options)]
     lines += [
         "",
         "set -eo pipefail  # not -u: the module command of some clusters trips over it",
         "# One thread per worker process: the processes share the cores Slurm gave the task.",
         "export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1",
         "# Every task, on any node, must find the same checkpoints (a shared file system).",
-        f'export {CHECKPOINTS_ENV}="${{{CHECKPOINTS_ENV}:-{checkpoints}}}"',
+        # The path is quoted and read back through a variable: an expansion is never evaluated twice,
+        # so `$(...)` or a quote in the path stays text.
+        f"aectl_checkpoints={shlex.quote(str(checkpoints))}",
+        f'export {CHECKPOINTS_ENV}="${{{CHECKPOINTS_ENV}:-$aectl_checkpoints}}"',
         *options.setup,
         'echo "aectl: array job ${SLURM_ARRAY_JOB_ID:-?} task ${SLURM_ARRAY_TASK_ID:-?} on $(hostname)"',
         "# exec: the worker replaces this shell, so the batch-shell signal reaches it.",

@@ -30,7 +30,7 @@ from sqlalchemy import func, insert, select, update
 from sqlalchemy.engine import Engine
 
 from aectl import queue
-from aectl.config import DEFAULT_RUNS, USER_ERRORS, ConfigError, RunConfig, protocol_for
+from aectl.config import DEFAULT_RUNS, USER_ERRORS, ConfigError, RunConfig, protocol_setting
 from aectl.db import Config, Job, Result, Sweep, SweepMember, db_now, init_schema
 from agents.params import ParamError, param_fields, parse_params
 from agents.registry import get_agent
@@ -212,7 +212,7 @@ def _parse_experiment(raw: Any, where: str) -> Experiment:
         raise SweepError(f"{where}.protocol: must be a table")
     for key, value in protocol.items():
         try:
-            protocol_for(env, {key: value})
+            protocol_setting(key, value)
         except USER_ERRORS as error:
             raise SweepError(f"{where}.protocol.{key}: {error}") from None
     _check_param_values(agent_cls, agent, env, params, f"{where}.params")

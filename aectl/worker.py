@@ -280,7 +280,7 @@ def run_job(engine, jobs: list[queue.ClaimedJob], worker_id: str, options: Worke
             return ["lost"] + ["released"] * (len(jobs) - 1)
         for job in jobs:
             queue.release(engine, job)
-        saved = checkpoint is not None and not checkpoint.last_save_failed
+        saved = checkpoint is not None and stopped.saved and not checkpoint.last_save_failed
         log(f"{where}: released ({stopped}{'; checkpoint saved' if saved else ''})")
         return ["released"] * len(jobs)
     except Exception as error:
@@ -347,6 +347,7 @@ def work_loop(options: WorkerOptions, stop: StopRequest, slots: JobSlots, tally:
     engine = queue.open_queue(options.url)
     worker_id = new_worker_id()
     store = CheckpointStore.for_database(options.url)  # once per process
+    store.remove_stale_temporaries()  # left by workers killed mid-save
     deadline = time.monotonic() + options.max_time if options.max_time else None
     past_deadline = (lambda: time.monotonic() >= deadline) if deadline else (lambda: False)
     should_stop = lambda: stop() or past_deadline()

@@ -31,7 +31,7 @@ from torch.nn import functional as F
 from agents.base import Agent, obs_tensor
 from agents.mixture import GaussianMixture, MixturePolicyHead
 from agents.networks import StateActionQ, StateLayer, adam, descend, soft_update
-from agents.params import AgentParams, param
+from agents.params import AgentParams, MOST_COMPONENTS, MOST_PER_STATE, param
 from agents.registry import register
 from agents.replay import Batch
 
@@ -42,8 +42,8 @@ ACTOR_STD_SCALE = 2.0  # std = exp(2 tanh(.)) lies in [e^-2, e^2]
 class ActorCriticParams(AgentParams):
     actor_lr: float = param(1e-3, positive=True, high=1.0, help="actor (policy) learning rate")
     critic_lr: float = param(1e-2, positive=True, high=1.0, help="critic (action-value) learning rate")
-    num_samples: int = param(30, low=1, help="N: actions sampled per state for the baseline")
-    num_components: int = param(2, low=1, help="mixture components: 2 bimodal, 1 unimodal")
+    num_samples: int = param(30, low=1, high=MOST_PER_STATE, help="N: actions sampled per state for the baseline")
+    num_components: int = param(2, low=1, high=MOST_COMPONENTS, help="mixture components: 2 bimodal, 1 unimodal")
     eval_action: str = param("sample", choices=("sample", "mean"), evaluation=True,
                              help="evaluate with a sampled action, or the heaviest component's mean")
 

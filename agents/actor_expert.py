@@ -30,7 +30,7 @@ from agents.ascent import ascend_q
 from agents.base import Agent, obs_tensor
 from agents.mixture import GaussianMixture, MixturePolicyHead
 from agents.networks import LateFusionQ, StateLayer, adam, descend, soft_update, step_with
-from agents.params import AgentParams, param
+from agents.params import AgentParams, MOST_COMPONENTS, MOST_ITERATIONS, MOST_PER_STATE, param
 from agents.picnn_network import PICNNHead
 from agents.registry import register
 from agents.replay import Batch
@@ -43,9 +43,9 @@ ACTOR_STD_SCALE = 1.0  # std = exp(tanh(.)) lies in [e^-1, e]
 class ActorExpertParams(AgentParams):
     actor_lr: float = param(1e-3, positive=True, help="Actor (policy) learning rate")
     expert_lr: float = param(1e-2, positive=True, help="Expert (action-value) learning rate")
-    num_samples: int = param(30, low=1, help="N: actions sampled per state for CCEM")
+    num_samples: int = param(30, low=1, high=MOST_PER_STATE, help="N: actions sampled per state for CCEM")
     rho: float = param(0.2, positive=True, high=1.0, help="quantile kept: h = ceil(rho N)")
-    num_components: int = param(2, low=1, help="mixture components: 2 bimodal, 1 unimodal")
+    num_components: int = param(2, low=1, high=MOST_COMPONENTS, help="mixture components: 2 bimodal, 1 unimodal")
     architecture: str = param("shared", choices=("shared", "separate"),
                               help="share the first layer between Actor and Expert, or not")
     expert: str = param("free", choices=("free", "picnn"),
@@ -57,7 +57,7 @@ class ActorExpertParams(AgentParams):
     ascent_for_target: bool = param(False, help="refine the target's greedy action by gradient ascent")
     ascent_for_eval: bool = param(False, evaluation=True,
                                   help="refine the evaluation action by gradient ascent")
-    ascent_steps: int = param(10, low=1, help="most gradient-ascent steps on Q")
+    ascent_steps: int = param(10, low=1, high=MOST_ITERATIONS, help="most gradient-ascent steps on Q")
     ascent_lr: float = param(1e-2, positive=True, help="gradient-ascent step size")
     ascent_tol: float = param(1e-3, low=0.0, help="stop ascent when the mean relative change is below")
 

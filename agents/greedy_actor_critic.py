@@ -50,7 +50,7 @@ from agents.actor_expert import top_by_value
 from agents.base import Agent, obs_tensor
 from agents.mixture import GaussianMixture
 from agents.networks import StateActionQ, adam, descend, soft_update
-from agents.params import AgentParams, param
+from agents.params import AgentParams, MOST_PER_STATE, param
 from agents.registry import register
 from agents.replay import Batch
 
@@ -59,7 +59,7 @@ from agents.replay import Batch
 class GreedyActorCriticParams(AgentParams):
     actor_lr: float = param(1e-3, positive=True, high=1.0, help="actor and proposal learning rate")
     critic_lr: float = param(1e-2, positive=True, high=1.0, help="critic (action-value) learning rate")
-    num_samples: int = param(30, low=1, help="N: actions drawn from the proposal per state")
+    num_samples: int = param(30, low=1, high=MOST_PER_STATE, help="N: actions drawn from the proposal per state")
     rho: float = param(0.1, positive=True, high=1.0, help="quantile kept: h = ceil(rho N)")
     entropy_scale: float = param(0.01, low=0.0, help="weight of the proposal's entropy bonus")
     std_scale: float = param(1.0, positive=True, high=5.0,

@@ -13,6 +13,14 @@ import math
 from typing import Any
 
 
+# Upper bounds of counts that size what an update allocates or how long it loops. A per-state count
+# multiplies the batch (32 states x 10,000 actions x 200 units is 256 MB of activations); beyond these
+# a run fails for want of memory, or takes years, long after its sweep was accepted.
+MOST_PER_STATE = 10_000      # actions, particles or control points scored per state
+MOST_COMPONENTS = 100        # mixture components
+MOST_ITERATIONS = 1_000      # inner loops of one action search
+
+
 class ParamError(ValueError):
     """A hyperparameter that does not exist, has the wrong type, or lies outside its range."""
 

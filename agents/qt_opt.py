@@ -40,7 +40,7 @@ from agents.actor_expert import top_by_value
 from agents.base import Agent, obs_tensor
 from agents.mixture import GaussianMixture
 from agents.networks import StateActionQ, adam, descend, soft_update
-from agents.params import AgentParams, ParamError, param
+from agents.params import AgentParams, MOST_COMPONENTS, MOST_ITERATIONS, MOST_PER_STATE, ParamError, param
 from agents.registry import register
 from agents.replay import Batch
 from agents.targets import bootstrapped_values
@@ -54,10 +54,10 @@ LOG_2PI = math.log(2.0 * math.pi)
 @dataclasses.dataclass(frozen=True)
 class QTOptParams(AgentParams):
     expert_lr: float = param(1e-2, positive=True, high=1.0, help="action-value learning rate")
-    cem_iterations: int = param(2, low=1, help="CEM iterations per search")
-    num_samples: int = param(64, low=1, help="actions sampled per CEM iteration")
-    num_elites: int = param(6, low=1, help="top samples the mixture is fitted to")
-    num_components: int = param(2, low=1, help="mixture components: 2 bimodal, 1 unimodal")
+    cem_iterations: int = param(2, low=1, high=MOST_ITERATIONS, help="CEM iterations per search")
+    num_samples: int = param(64, low=1, high=MOST_PER_STATE, help="actions sampled per CEM iteration")
+    num_elites: int = param(6, low=1, high=MOST_PER_STATE, help="top samples the mixture is fitted to")
+    num_components: int = param(2, low=1, high=MOST_COMPONENTS, help="mixture components: 2 bimodal, 1 unimodal")
     exploration: str = param("sample", choices=("sample", "ou"),
                              help="sample from the CEM mixture, or CEM argmax plus OU noise")
 

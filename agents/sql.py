@@ -36,7 +36,7 @@ from torch.nn import functional as F
 
 from agents.base import Agent, obs_tensor
 from agents.networks import adam, descend, input_gradient, mlp, soft_update
-from agents.params import AgentParams, ParamError, param
+from agents.params import AgentParams, MOST_PER_STATE, ParamError, param
 from agents.registry import register
 from agents.replay import Batch
 
@@ -50,8 +50,8 @@ class SoftQParams(AgentParams):
     expert_lr: float = param(1e-2, positive=True, high=1.0, help="soft action-value learning rate")
     reward_scale: float = param(1.0, positive=True,
                                 help="rewards times this: 1 / temperature (1, 10, 100, 1000)")
-    value_particles: int = param(30, low=1, help="uniform actions in the soft-value estimate")
-    svgd_particles: int = param(30, low=2, help="sampler outputs per state in the SVGD update")
+    value_particles: int = param(30, low=1, high=MOST_PER_STATE, help="uniform actions in the soft-value estimate")
+    svgd_particles: int = param(30, low=2, high=MOST_PER_STATE, help="sampler outputs per state in the SVGD update")
     svgd_updated_fraction: float = param(0.5, positive=True, high=1.0,
                                          help="share of SVGD particles moved; the rest are held fixed")
 

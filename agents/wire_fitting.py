@@ -35,7 +35,7 @@ from torch.nn import functional as F
 
 from agents.base import Agent, obs_tensor
 from agents.networks import HIDDEN, adam, descend, hidden_layer, output_layer, soft_update
-from agents.params import AgentParams, param
+from agents.params import AgentParams, MOST_PER_STATE, param
 from agents.registry import register
 from agents.replay import Batch
 from agents.targets import next_state_values
@@ -48,7 +48,7 @@ POINT_BIAS_INIT = 1.0     # spreads the control points over the box at any state
 @dataclasses.dataclass(frozen=True)
 class WireFittingParams(AgentParams):
     expert_lr: float = param(1e-2, positive=True, high=1.0, help="action-value learning rate")
-    num_points: int = param(1000, low=1, help="m: control points (wires) per state")
+    num_points: int = param(1000, low=1, high=MOST_PER_STATE, help="m: control points (wires) per state")
 
 
 class WireFittingNetwork(nn.Module):

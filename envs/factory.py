@@ -34,6 +34,10 @@ def resolve(name: str, env_id: str | None = None) -> str:
     """The gymnasium id for a short name (or any registered gymnasium id used directly)."""
     register_bimodal()
     if env_id:
+        try:
+            gym.spec(env_id)
+        except (gym.error.Error, ImportError) as error:  # "module:Env-v0" imports the module
+            raise UnknownEnvironment(f"unknown gymnasium id {env_id!r}: {error}") from None
         return env_id
     if name in ENVIRONMENTS:
         return ENVIRONMENTS[name][0]
@@ -71,8 +75,10 @@ def make_env(name: str, seed: int | None = None, env_id: str | None = None, **kw
     defaults = ENVIRONMENTS.get(name, (gym_id, {}))[1]
     try:
         env = gym.make(gym_id, **{**defaults, **kwargs})
-    except TypeError as error:
-        raise UnknownEnvironment(f"environment {name!r} rejected its arguments: {error}") from None
+    except Exception as error:  # TypeError, gymnasium's assertions, a custom environment's own checks
+        message = (str(error).splitlines() or [""])[0]
+        raise UnknownEnvironment(f"environment {name!r} rejected its arguments: "
+                                 f"{type(error).__name__}: {message}") from None
     if seed is not None:
         env.reset(seed=seed)
         env.action_space.seed(seed)

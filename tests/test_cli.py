@@ -292,6 +292,7 @@ env = "Bimodal"
 [experiments.protocol]
 train_steps = 20
 eval_every = 10
+batch_size = 8   # smaller than train_steps: a run that never updates is refused
 """
 
 

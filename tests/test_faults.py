@@ -42,6 +42,7 @@ expert_lr = [1e-3, 1e-2, 1e-1, 1.0]
 [experiments.protocol]
 train_steps = 20
 eval_every = 10
+batch_size = 8   # smaller than train_steps: a run that never updates is refused
 """
 BIMODAL_EVAL_STEPS = [0, 10, 20]
 

@@ -1,5 +1,6 @@
 """`aectl slurm`: the job-array script it writes, and that script on a real one-node Slurm."""
 
+import os
 import shlex
 import subprocess
 import time
@@ -66,7 +67,8 @@ def test_script_holds_the_directives_and_the_worker_command(tmp_path, monkeypatc
     # The worker stops before Slurm's warning signal, which comes before the limit.
     assert limit - 300 < limit - slurm.SIGNAL_LEAD_S
     assert "module load python/3.11\n" in script
-    assert f'AECTL_CHECKPOINTS="${{AECTL_CHECKPOINTS:-{tmp_path}/aectl-checkpoints}}"' in script
+    assert f"aectl_checkpoints={tmp_path}/aectl-checkpoints\n" in script
+    assert 'export AECTL_CHECKPOINTS="${AECTL_CHECKPOINTS:-$aectl_checkpoints}"' in script
     assert "WARNING" not in script
     assert subprocess.run(["bash", "-n"], input=script, text=True).returncode == 0
 
@@ -105,6 +107,55 @@ def test_bad_options_are_one_line_errors(cli, sqlite_url, args, message):
     assert result.exit_code == 2
     assert message in result.stderr and len(result.stderr.strip().splitlines()) == 1
     assert result.stdout == ""
+
+
+INJECTIONS = ["x\ntouch {owned} #", "x\rtouch {owned}", "$(touch {owned})", "`touch {owned}`",
+              "x'; touch {owned}; '", 'x"; touch {owned}; "']
+
+
+@pytest.mark.parametrize("option", ["--job-name", "--account", "--sbatch-option", "--setup", "--sweep"])
+@pytest.mark.parametrize("payload", [p for p in INJECTIONS if "\n" in p or "\r" in p])
+def test_a_line_break_in_any_value_is_refused(cli, tmp_path, option, payload):
+    owned = tmp_path / "owned"
+    value = payload.format(owned=owned)
+    if option == "--sbatch-option":
+        value = "--partition=" + value
+    result = cli("slurm", "--db", f"sqlite:///{tmp_path}/a.db", option, value)
+    assert result.exit_code == 2 and "line break" in result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1 and result.stdout == ""
+
+
+def run_script(script: str, tmp_path) -> None:
+    """Run the script's shell up to the worker (the exec line replaced by a harmless one)."""
+    shell = script.replace("\nexec ", "\necho would run ")
+    subprocess.run(["bash", "-c", shell], cwd=tmp_path, capture_output=True, text=True, timeout=30,
+                   env={"PATH": os.environ["PATH"], "HOME": str(tmp_path)})
+
+
+@pytest.mark.parametrize("payload", [p for p in INJECTIONS if "\n" not in p and "\r" not in p])
+def test_shell_syntax_in_values_stays_text(tmp_path, monkeypatch, payload):
+    """$(...), backticks and quotes in every value, the --db path and AECTL_CHECKPOINTS included,
+    run nothing when the script runs, and each reaches sbatch or the worker as it was written."""
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.delenv("AECTL_CHECKPOINTS", raising=False)
+    owned = tmp_path / "owned"
+    value = payload.format(owned=owned)
+    options = slurm.ArrayOptions(db_url=f"sqlite:///{tmp_path}/{value}.db", sweep=value, job_name=value,
+                                 account=value, sbatch_options=(f"--comment={value}",))
+    script = slurm.render_script(options)
+    directives, argv = script_parts(script)
+    assert directives["--job-name"] == directives["--account"] == directives["--comment"] == value
+    assert argv[argv.index("--db") + 1] == f"sqlite:///{tmp_path}/{value}.db"
+    assert argv[argv.index("--sweep") + 1] == value
+    run_script(script, tmp_path)
+    assert not owned.exists()
+    # The checkpoint directory from the environment, with shell syntax in it, is quoted too.
+    monkeypatch.setenv("AECTL_CHECKPOINTS", str(tmp_path / value))
+    script = slurm.render_script(slurm.ArrayOptions(db_url="postgresql+psycopg://me@db/aectl"))
+    probe = script.replace("\nexec ", '\nprintf %s "$AECTL_CHECKPOINTS" > checkpoints.txt\nexec ')
+    run_script(probe, tmp_path)
+    assert not owned.exists()
+    assert (tmp_path / "checkpoints.txt").read_text() == str(tmp_path / value)
 
 
 def test_script_goes_to_stdout_or_a_file(cli, tmp_path, sqlite_url):
