@@ -218,14 +218,38 @@ def check_schema(engine: Engine) -> None:
     try:
         with engine.connect() as conn:
             version = conn.execute(select(SchemaInfo.value).where(SchemaInfo.key == "schema_version")).scalar()
+            tables = set(inspect(conn).get_table_names())
     except Exception as error:
+        if _disk_full(error):
+            raise DatabaseError(f"the disk of the database at {engine.url!r} is full ({_first_line(error)}); "
+                                "free some space and start again") from None
         raise DatabaseError(f"no aectl database at {engine.url!r} ({_first_line(error)}); "
                             "run `aectl db init` or `aectl sweep create` first") from None
     if version is None:
         raise DatabaseError(f"{engine.url!r} has no aectl schema version; run `aectl db init`")
-    if int(version) > SCHEMA_VERSION:
+    try:
+        number = int(version)
+    except (TypeError, ValueError):
+        raise DatabaseError(f"{engine.url!r} records schema version {version!r}, which is not a number: "
+                            "the database is damaged or not aectl's") from None
+    missing = sorted(set(Base.metadata.tables) - tables)
+    if missing and number <= SCHEMA_VERSION:
+        raise DatabaseError(f"the aectl database at {engine.url!r} lacks its table{'s' * (len(missing) > 1)} "
+                            f"{', '.join(missing)}: it is damaged; restore it from a backup")
+    if number > SCHEMA_VERSION:
         raise DatabaseError(f"the database was created by a newer aectl (schema {version}, this "
                             f"aectl understands up to {SCHEMA_VERSION}); upgrade aectl")
+
+
+def _disk_full(error: BaseException) -> bool:
+    """Whether ``error`` (SQLAlchemy's, the driver's, or the OS's) says that a disk is full."""
+    import errno
+
+    cause = getattr(error, "orig", None) or error
+    if isinstance(cause, OSError) and cause.errno in (errno.ENOSPC, errno.EDQUOT):
+        return True
+    text = str(cause).lower()
+    return "disk is full" in text or "no space left" in text or "disk full" in text
 
 
 def _first_line(error: Exception) -> str:

@@ -38,6 +38,9 @@ from envs.factory import UnknownEnvironment, resolve
 
 PRESETS_DIR = Path(__file__).parent / "presets"
 FALLBACK_RUNS = 10  # an environment the study does not list (a gymnasium id used directly)
+# Jobs a sweep may expand to unless told otherwise (--job-limit): about nine times the whole thesis
+# (115,470), and still a few minutes and a few gigabytes of memory to plan.
+DEFAULT_JOB_LIMIT = 1_000_000
 
 TOP_KEYS = ("name", "description", "runs", "experiments", "include")
 EXPERIMENT_KEYS = ("label", "agent", "env", "runs", "env_id", "env_kwargs", "params", "protocol")
@@ -133,15 +136,21 @@ def resolve_source(source: str | Path) -> tuple[Path, str]:
                      f"{', '.join(preset_names())})")
 
 
-def load_sweep(source: str | Path) -> SweepSpec:
-    """Read and check a sweep file or preset; raises SweepError naming the file and the key."""
+def load_sweep(source: str | Path, *, included_by: str | None = None) -> SweepSpec:
+    """Read and check a sweep file or preset; raises SweepError naming the file and the key.
+
+    ``included_by``: the file whose ``include`` names this one; such a file may not include others
+    (one level deep), which is checked before it is parsed, so a file including itself is refused.
+    """
     path, shown = resolve_source(source)
     try:
         document = tomllib.loads(path.read_text(encoding="utf-8"))
     except tomllib.TOMLDecodeError as error:
-        raise SweepError(f"{shown}: not valid TOML: {error}") from None
+        raise SweepError(f"{shown}: not valid TOML: {' '.join(str(error).split())}") from None
     except (OSError, UnicodeDecodeError) as error:
         raise SweepError(f"{shown}: cannot read: {error}") from None
+    if included_by is not None and "include" in document:
+        raise SweepError(f"{included_by}: {shown!r} includes other sweeps itself; include those directly")
     is_preset = path.parent.resolve() == PRESETS_DIR.resolve()
     return parse_sweep(document, shown, default_name=path.stem,
                        source=path.stem if is_preset else str(source))
@@ -179,13 +188,7 @@ def _included(names, shown: str) -> list[SweepSpec]:
     """The sweeps an ``include = [...]`` list names (presets or files), one level deep."""
     if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
         raise SweepError(f"{shown}: include: must be a list of preset names or sweep files")
-    specs = []
-    for i, name in enumerate(names):
-        spec = load_sweep(name)
-        if "include" in spec.document:
-            raise SweepError(f"{shown}: include[{i}]: {name!r} includes other sweeps itself; include those directly")
-        specs.append(spec)
-    return specs
+    return [load_sweep(name, included_by=f"{shown}: include[{i}]") for i, name in enumerate(names)]
 
 
 def _parse_experiment(raw: Any, where: str) -> Experiment:
@@ -310,25 +313,47 @@ def coarsen(table: dict[str, Any], stride: int | None) -> dict[str, Any]:
     return {key: value[::stride] if isinstance(value, list) else value for key, value in table.items()}
 
 
+def _seeds(spec: SweepSpec, experiment: Experiment, runs: int | None) -> int:
+    return runs or experiment.runs or spec.runs or DEFAULT_RUNS.get(experiment.env, FALLBACK_RUNS)
+
+
+def count_jobs(spec: SweepSpec, *, runs: int | None = None, grid_stride: int | None = None) -> int:
+    """The jobs the sweep expands to, at most (a setting reached twice is one), counted without
+    expanding anything: settings times runs, per experiment."""
+    return sum(math.prod(len(value) for value in [*coarsen(e.params, grid_stride).values(),
+                                                  *coarsen(e.env_kwargs, grid_stride).values()]
+                         if isinstance(value, list)) * _seeds(spec, e, runs)
+               for e in spec.experiments)
+
+
 def plan_sweep(spec: SweepSpec, *, runs: int | None = None, train_steps: int | None = None,
-               grid_stride: int | None = None, name: str | None = None) -> SweepPlan:
+               grid_stride: int | None = None, name: str | None = None,
+               job_limit: int | None = DEFAULT_JOB_LIMIT) -> SweepPlan:
     """Build and validate every RunConfig of the sweep; nothing is written anywhere.
 
     ``runs`` replaces every experiment's number of runs; ``train_steps`` replaces every experiment's
     training length (which makes new configurations: the protocol is part of a config's identity);
-    ``grid_stride`` keeps every k-th value of each swept list (see ``coarsen``).
+    ``grid_stride`` keeps every k-th value of each swept list (see ``coarsen``). A sweep of more than
+    ``job_limit`` jobs (None: no limit) is refused before it is expanded: a grid of 10^9 settings
+    would otherwise fill the memory long before it reached a database.
     """
     runs = _positive_int(runs, "--runs")
     train_steps = _positive_int(train_steps, "--train-steps")
     grid_stride = _positive_int(grid_stride, "--grid-stride")
     if name is not None and not NAME_PATTERN.match(name):
         raise SweepError(f"--name: must be letters, digits and . _ + -, got {name!r}")
+    if job_limit is not None:
+        total = count_jobs(spec, runs=runs, grid_stride=grid_stride)
+        if total > job_limit:
+            raise SweepError(f"{spec.source}: the sweep expands to up to {total:,} jobs, more than the limit of "
+                             f"{job_limit:,}; pass --job-limit {total} to create it anyway, or make it smaller "
+                             "(--runs, --grid-stride, fewer values)")
     members: dict[tuple[str, str], Member] = {}
     for experiment in spec.experiments:
         protocol = dict(experiment.protocol)
         if train_steps is not None:
             protocol["train_steps"] = train_steps
-        seeds = runs or experiment.runs or spec.runs or DEFAULT_RUNS.get(experiment.env, FALLBACK_RUNS)
+        seeds = _seeds(spec, experiment, runs)
         for env_kwargs in expand_grid(coarsen(experiment.env_kwargs, grid_stride)):
             for params in expand_grid(coarsen(experiment.params, grid_stride)):
                 try:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import sys
 from contextlib import contextmanager
 from typing import Annotated, NoReturn, Optional
@@ -19,6 +20,17 @@ class UserError(ValueError):
     """Anything a user got wrong that a command detects itself."""
 
 
+def check_seconds(option: str, value: float | None, zero_means: str | None = None) -> None:
+    """A duration option must be a finite number of seconds above 0 (or 0 where ``zero_means`` says
+    what 0 does). NaN passes every comparison and infinity overflows a database interval: a lease
+    of either is never renewed properly and its job never reclaimed."""
+    if value is None:
+        return
+    if not math.isfinite(value) or value < 0 or (value == 0 and zero_means is None):
+        allowed = f"0 ({zero_means}) or positive" if zero_means else "positive"
+        raise UserError(f"{option} must be a finite number of seconds, {allowed}; got {value}")
+
+
 def fail(message: str, code: int = 2) -> NoReturn:
     print(f"aectl: error: {message}", file=sys.stderr)
     raise typer.Exit(code)
@@ -31,6 +43,8 @@ def user_errors():
         yield
     except (UserError, DatabaseError) as error:
         fail(str(error))
+    except OSError as error:  # a path that cannot be written or read, a full disk: the user's to fix
+        fail(describe_os_error(error))
     except Exception as error:
         if isinstance(error, (typer.Exit, typer.Abort)):
             raise
@@ -41,6 +55,17 @@ def user_errors():
         if isinstance(error, USER_ERRORS):
             fail(str(error))
         raise
+
+
+def describe_os_error(error: OSError) -> str:
+    """One line for a file-system error: which path, what went wrong, and for a full disk, that."""
+    import errno
+
+    where = f" {error.filename!r}" if error.filename is not None else ""
+    reason = error.strerror or str(error) or type(error).__name__
+    if error.errno in (errno.ENOSPC, errno.EDQUOT):
+        return f"the disk is full: cannot write{where} ({reason}); free some space and try again"
+    return f"cannot use{where}: {reason}"
 
 
 def register(app: typer.Typer) -> None:  # this module adds no commands

@@ -39,8 +39,12 @@ def slurm(
     """
     from aectl import slurm as slurm_script
     from aectl.db import resolve_url
+    from aectl.outputs import output_problem
 
     with user_errors():
+        problem = output_problem(out) if out is not None else None
+        if problem:
+            raise UserError(f"--out: {problem}")
         url = resolve_url(db)
         options = slurm_script.ArrayOptions(
             db_url=url, sweep=sweep, array=array, time=time, account=account, cpus_per_task=cpus_per_task,

@@ -7,7 +7,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from aectl.commands.common import DbOption, user_errors
+from aectl.commands.common import DbOption, UserError, user_errors
 
 sweep_app = typer.Typer(
     help="Create sweeps from presets or sweep files, and inspect them.\n\n"
@@ -25,6 +25,8 @@ def create(
         "--grid-stride", metavar="K", help="keep every K-th value of each swept list (2: the powers of ten of a 1-5 grid)")] = None,
     name: Annotated[Optional[str], typer.Option("--name", help="sweep name in the database (default: the file's name)")] = None,
     dry_run: Annotated[bool, typer.Option("--dry-run", help="show what would be created and what it would cost; write nothing")] = False,
+    job_limit: Annotated[Optional[int], typer.Option(
+        "--job-limit", metavar="N", help="refuse a sweep of more than N jobs (settings x runs), counted before it is expanded (default 1,000,000)")] = None,
     estimate: EstimateOption = True,
     procs: ProcsOption = 2,
     db: DbOption = None,
@@ -43,8 +45,11 @@ def create(
     from aectl.db import DatabaseError, make_engine, resolve_url
 
     with user_errors():
+        if job_limit is not None and job_limit < 1:
+            raise UserError(f"--job-limit must be at least 1, got {job_limit}")
         plan = sweeps.plan_sweep(sweeps.load_sweep(source), runs=runs, train_steps=train_steps,
-                                 grid_stride=grid_stride, name=name)
+                                 grid_stride=grid_stride, name=name,
+                                 job_limit=sweeps.DEFAULT_JOB_LIMIT if job_limit is None else job_limit)
         groups = plan.groups()
         if dry_run:
             cost = _estimates([plan])[0] if estimate else None

@@ -6,7 +6,9 @@ from typing import Annotated, Optional
 
 import typer
 
-from aectl.commands.common import DbOption, UserError, user_errors
+from aectl.commands.common import DbOption, UserError, check_seconds, user_errors
+
+MOST_LEASE_S = 7 * 24 * 3600.0
 
 
 def worker(
@@ -37,11 +39,12 @@ def worker(
         for option, value in (("--procs", procs), ("--max-jobs", max_jobs), ("--max-attempts", max_attempts)):
             if value is not None and value < 1:
                 raise UserError(f"{option} must be at least 1, got {value}")
-        for option, value in (("--max-time", max_time), ("--lease", lease)):
-            if value is not None and value <= 0:
-                raise UserError(f"{option} must be positive, got {value}")
-        if checkpoint_every < 0:
-            raise UserError(f"--checkpoint-every must be 0 (no checkpoints) or positive, got {checkpoint_every}")
+        check_seconds("--max-time", max_time)
+        check_seconds("--lease", lease)
+        check_seconds("--checkpoint-every", checkpoint_every, zero_means="no checkpoints")
+        if lease > MOST_LEASE_S:
+            raise UserError(f"--lease must be at most {MOST_LEASE_S:.0f} s (a week): a killed worker's job "
+                            f"waits that long to be reclaimed; got {lease}")
         options = WorkerOptions(url=db, sweep=sweep, max_jobs=max_jobs, max_time=max_time, wait=wait,
                                 lease_s=lease, max_attempts=max_attempts,
                                 checkpoint_every_s=checkpoint_every or None,

@@ -20,6 +20,7 @@ import numpy as np
 import pandas as pd
 from matplotlib.figure import Figure
 
+from aectl.outputs import output_problem
 from aectl.reports.curves import LearningCurve
 from aectl.reports.data import ReportError
 from aectl.reports.selection import ACTOR_LR, PANEL_TITLES, VALUE_LR, Variant
@@ -38,9 +39,9 @@ def check_output(path: str | os.PathLike) -> Path:
     if path.suffix.lower() not in FIGURE_FORMATS:
         raise ReportError(f"cannot draw to {str(path)!r}: the file name must end in "
                           f"{', '.join(FIGURE_FORMATS)}")
-    parent = path.parent if str(path.parent) else Path(".")
-    if not parent.is_dir():
-        raise ReportError(f"cannot write {str(path)!r}: no directory {str(parent)!r}")
+    problem = output_problem(path)
+    if problem:
+        raise ReportError(problem)
     return path
 
 
