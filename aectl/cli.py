@@ -7,8 +7,10 @@ from __future__ import annotations
 
 import importlib
 import pkgutil
+import sys
 
 import typer
+from typer.exceptions import TyperException
 
 app = typer.Typer(
     name="aectl",
@@ -29,4 +31,18 @@ def _register_commands() -> None:
 
 def main() -> None:
     _register_commands()
-    app()
+    try:
+        code = app(standalone_mode=False)
+    except TyperException as error:
+        # One line, as every other user error: a wrong option or value (a usage error carries the
+        # command it was given to), and where the help is.
+        message = " ".join(error.format_message().split())
+        if message:  # empty: a group called without a command, whose help has just been printed
+            context = getattr(error, "ctx", None)
+            hint = f" (see `{context.command_path} --help`)" if context is not None else ""
+            print(f"aectl: error: {message}{hint}", file=sys.stderr)
+        sys.exit(error.exit_code)
+    except typer.Abort:  # Ctrl-C at a prompt or before a command took over the signal
+        print("aectl: aborted", file=sys.stderr)
+        sys.exit(130)
+    sys.exit(code if isinstance(code, int) else 0)
