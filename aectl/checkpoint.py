@@ -189,7 +189,8 @@ class CheckpointStore:
         except FileNotFoundError:
             return None
         except pickle.UnpicklingError as error:
-            found = re.search(r"Unsupported global: GLOBAL (\S+)", str(error))
+            # torch names the refused callable in one of two phrasings, by why it refused it.
+            found = re.search(r"unsupported (?:global: )?GLOBAL (\S+)", str(error), re.IGNORECASE)
             if found is None:
                 return self._unreadable(path, error)
             log.warning("refusing checkpoint %s: it asks to run %s, which a checkpoint of aectl never "

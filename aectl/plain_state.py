@@ -32,16 +32,16 @@ def to_plain(value: Any, where: str = "state") -> Any:
 
     if value is None or isinstance(value, torch.Tensor):
         return value
-    for atom in _ATOMS:
-        if isinstance(value, atom):
-            # A subclass (torch.__version__ is a str subclass) would be a class to rebuild: its base.
-            return value if type(value) is atom else atom(value)
     if isinstance(value, np.ndarray):
         if value.dtype.hasobject:
             raise TypeError(f"{where}: a numpy array of Python objects cannot be stored as data")
         return {_ARRAY: torch.from_numpy(np.ascontiguousarray(value))}
-    if isinstance(value, np.generic):
+    if isinstance(value, np.generic):  # before the atoms: np.float64 is a float, and must stay np.float64
         return {_SCALAR: torch.from_numpy(np.asarray(value).reshape(()).copy())}
+    for atom in _ATOMS:
+        if isinstance(value, atom):
+            # A subclass (torch.__version__ is a str subclass) would be a class to rebuild: its base.
+            return value if type(value) is atom else atom(value)
     if isinstance(value, dict):
         # An OrderedDict (a module's state_dict) stays one: torch's loader knows that type.
         plain = OrderedDict() if isinstance(value, OrderedDict) else {}

@@ -1,6 +1,9 @@
 """Checkpoint and resume: an interrupted-and-resumed run is bitwise the uninterrupted run."""
 
 import logging
+import os
+import pickle
+import time
 
 import gymnasium as gym
 import numpy as np
@@ -8,7 +11,8 @@ import pytest
 import torch
 
 import aectl.build
-from aectl.checkpoint import (CheckpointStore, JobCheckpoint, checkpoint_dir, env_state,
+import aectl.checkpoint
+from aectl.checkpoint import (STALE_TMP_S, CheckpointStore, JobCheckpoint, checkpoint_dir, env_state,
                               load_env_state)
 from aectl.config import RunConfig
 from aectl.runner import Run, RunInterrupted, run
@@ -254,8 +258,9 @@ def test_checkpoint_directory_beside_the_database(tmp_path, monkeypatch):
 
 
 @pytest.mark.parametrize("env_id", ["Pendulum-v1", "Hopper-v5", "Ant-v5"])
-def test_environment_state_restores_bitwise(env_id):
-    """Physics, time limit and reset generator carry over, through terminations and resets."""
+def test_environment_state_restores_bitwise(env_id, tmp_path):
+    """Physics, time limit and reset generator carry over, through terminations and resets, and
+    through a checkpoint file read as data only (MuJoCo's MjData as its own bytes, not a pickle)."""
     actions = np.random.default_rng(1).uniform(-1, 1, size=(1200,) + gym.make(env_id).action_space.shape)
 
     def play(env, chunk):
@@ -270,10 +275,102 @@ def test_environment_state_restores_bitwise(env_id):
     env = gym.make(env_id)
     env.reset(seed=3)
     play(env, actions[:150])
-    state = env_state(env)
+    store = CheckpointStore(tmp_path)
+    store.save(0, {"env": env_state(env)})
+    state = store.load(0)["env"]
     expected = play(env, actions[150:])
     fresh = gym.make(env_id)
     fresh.reset(seed=99)  # another state and generator: the restore must overwrite both
     load_env_state(fresh, state)
     assert play(fresh, actions[150:]) == expected
     assert any(isinstance(item, bytes) for item in expected)  # at least one reset was replayed
+
+
+class Payload:
+    """What an attacker would put in a shared checkpoint directory: unpickling it runs a command."""
+
+    def __init__(self, marker):
+        self.marker = marker
+
+    def __reduce__(self):
+        return (os.system, (f"touch {self.marker}",))
+
+
+@pytest.mark.parametrize("writer, said", [("torch.save", "refusing checkpoint"),
+                                          ("pickle protocol 2", "refusing checkpoint"),
+                                          ("pickle protocol 4", "unreadable checkpoint")])
+def test_a_crafted_checkpoint_is_refused_never_run(tmp_path, caplog, writer, said):
+    """A pickle that runs a command when loaded: refused (or unreadable: torch's loader stops at an
+    instruction it does not know before it reaches the command), logged in one line, never run."""
+    marker = tmp_path / "owned"
+    store = CheckpointStore(tmp_path / "ckpt")
+    store.directory.mkdir()
+    state = {"format": 3, "t": 5, "agent": Payload(marker)}
+    with open(store.path(4), "wb") as file:
+        if writer == "torch.save":
+            torch.save(state, file)
+        else:
+            pickle.dump(state, file, protocol=int(writer[-1]))
+    with caplog.at_level(logging.WARNING, logger="aectl.checkpoint"):
+        assert store.load(4) is None
+    assert not marker.exists()
+    messages = [r.getMessage() for r in caplog.records if r.name == "aectl.checkpoint"]
+    assert len(messages) == 1 and said in messages[0] and "\n" not in messages[0], messages
+    assert "starts from step 0" in messages[0]
+    if said == "refusing checkpoint":
+        assert "system" in messages[0]
+    # The job that finds it starts over and gives the result of a run that never had a checkpoint.
+    config = RunConfig.build("ae", "Bimodal", protocol=BIMODAL)
+    result = run(config, 0, checkpoint=store.job(4, every_s=None))
+    assert not marker.exists() and result.resumed_at == []
+    assert result.eval_means == run(config, 0).eval_means
+
+
+def test_a_checkpoint_holds_plain_data_only(tmp_path):
+    """Saved and loaded without pickle's code: numpy arrays and scalars come back with their dtype,
+    generator states (128-bit integers) exactly; an object of another type is refused before any
+    file is written."""
+    store = CheckpointStore(tmp_path)
+    rng = np.random.default_rng(7)
+    state = {"obs": np.arange(6, dtype=np.float32).reshape(2, 3), "flag": np.bool_(True),
+             "x": np.float64(0.1), "rng": rng.bit_generator.state, "pairs": [(1, "a"), (2, None)],
+             "blob": b"\x00\x01", "tensor": torch.arange(3)}
+    store.save(1, state)
+    loaded = store.load(1)
+    assert loaded["obs"].dtype == np.float32 and np.array_equal(loaded["obs"], state["obs"])
+    assert type(loaded["flag"]) is np.bool_ and type(loaded["x"]) is np.float64 and loaded["x"] == 0.1
+    assert loaded["rng"] == state["rng"] and loaded["pairs"] == state["pairs"] and loaded["blob"] == b"\x00\x01"
+    assert torch.equal(loaded["tensor"], state["tensor"])
+    with pytest.raises(TypeError, match="cannot be stored as data"):
+        store.save(2, {"agent": Payload(tmp_path / "never")})
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["1.pt"]
+
+
+def test_stale_temporary_files_are_removed(tmp_path):
+    """A save killed mid-way leaves its temporary file (as large as a checkpoint): the next load of
+    that job, or a worker starting, removes it once its writer is gone; a live writer's is kept."""
+    store = CheckpointStore(tmp_path)
+    host = aectl.checkpoint._HOST
+    dead = _dead_pid()
+    killed = tmp_path / f".3.pt.{host}.{dead}.0badf00d.tmp"         # its writer is gone
+    writing = tmp_path / f".3.pt.{host}.{os.getppid()}.1badf00d.tmp"   # its writer still runs
+    elsewhere = tmp_path / ".3.pt.other-node.12.2badf00d.tmp"        # another host, quiet for hours
+    recent = tmp_path / ".5.pt.other-node.12.3badf00d.tmp"           # another host, written just now
+    for path in (killed, writing, elsewhere, recent):
+        path.write_bytes(b"half a checkpoint")
+    hours_ago = time.time() - STALE_TMP_S - 60
+    os.utime(elsewhere, (hours_ago, hours_ago))
+    assert store.load(3) is None
+    assert not killed.exists() and not elsewhere.exists()
+    assert writing.exists() and recent.exists()
+    os.utime(recent, (hours_ago, hours_ago))
+    assert store.remove_stale_temporaries() == 1 and not recent.exists()
+    assert writing.exists()
+
+
+def _dead_pid() -> int:
+    import subprocess
+
+    child = subprocess.Popen(["true"])
+    child.wait()
+    return child.pid

@@ -109,3 +109,42 @@ def test_every_agent_at_its_largest_learning_rates_gives_a_result_not_a_crash(ag
     result = run(config, 0)
     assert result.steps == 80 or result.diverged
     assert all(math.isfinite(m) for m in result.eval_means)
+
+
+def test_a_stop_during_an_evaluation_ends_the_run_within_one_step(tmp_path):
+    """An evaluation episode can be long (here a million steps): a signal that comes during one
+    still ends the run at the next step, with nothing saved (half a step is no state to resume)."""
+    from aectl.checkpoint import CheckpointStore
+
+    config = RunConfig.build("ddpg", "Pendulum", env_kwargs={"max_episode_steps": 1_000_000},
+                             protocol={"train_steps": 40, "eval_every": 20, "eval_episodes": 1})
+    polls = {"n": 0}
+
+    def should_stop():
+        polls["n"] += 1
+        return polls["n"] > 50      # asked to stop 50 steps into the step-0 evaluation
+
+    store = CheckpointStore(tmp_path)
+    with pytest.raises(RunInterrupted, match="during the evaluation at step 0") as stopped:
+        run(config, 0, should_stop=should_stop, checkpoint=store.job(1, every_s=None))
+    assert polls["n"] == 51 and stopped.value.saved is False
+    assert store.load(1) is None
+
+
+def test_environments_are_checked_when_a_config_is_built():
+    """Built, reset and stepped once per distinct arguments: what would fail or never end is refused."""
+    from envs.factory import UnknownEnvironment
+
+    for kwargs, message in [({"g": float("nan")}, "must be finite"), ({"g": "heavy"}, "fails when stepped"),
+                            ({"max_episode_steps": -1}, "max_episode_steps"),
+                            ({"gravity": 3.0}, "rejected its arguments")]:
+        with pytest.raises(UnknownEnvironment, match=message):
+            RunConfig.build("ddpg", "Pendulum", env_kwargs=kwargs)
+    import gymnasium as gym
+
+    endless = "aectl-test/EndlessPendulum-v0"  # Pendulum registered without a time limit
+    if endless not in gym.registry:
+        gym.register(endless, entry_point="gymnasium.envs.classic_control.pendulum:PendulumEnv")
+    with pytest.raises(UnknownEnvironment, match="no bound on an episode"):
+        RunConfig.build("ddpg", endless)
+    assert RunConfig.build("ddpg", endless, env_kwargs={"max_episode_steps": 50}).env_id == endless
