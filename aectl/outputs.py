@@ -15,6 +15,15 @@ def output_problem(path: str | os.PathLike) -> str | None:
         return f"cannot write {str(path)!r}: no directory {str(parent)!r}"
     if path.is_dir():
         return f"cannot write {str(path)!r}: it is a directory; name a file in it"
-    if not os.access(parent, os.W_OK) or (path.exists() and not os.access(path, os.W_OK)):
-        return f"cannot write {str(path)!r}: permission denied"
+    # Opening it is the one test that tells (root passes every permission check, and /proc or a
+    # read-only mount refuse only at the open): a new file is made and removed, an existing one is
+    # opened for appending and left as it was.
+    existed = path.exists()
+    try:
+        with open(path, "ab" if existed else "xb"):
+            pass
+    except OSError as error:
+        return f"cannot write {str(path)!r}: {error.strerror or error}"
+    if not existed:
+        path.unlink(missing_ok=True)
     return None

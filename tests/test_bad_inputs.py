@@ -210,7 +210,7 @@ REPORTS = [
     case("curves-smooth-negative", "report curves --smooth -3", "--smooth"),
     *report_cases("figure", "report figure 6.1", every=False),
     case("figure-unknown", "report figure 99.9", "99.9"),
-    case("figure-no-id", "report figure", "FIGURE"),
+    case("figure-word", "report figure six", "six"),
     case("report-unknown", "report pie", "pie"),
     case("best-format", "best-params --format html", "html"),
     case("best-bootstrap", "best-params --bootstrap -1", "bootstrap"),
