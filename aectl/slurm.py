@@ -204,8 +204,7 @@ def render_script(options: ArrayOptions, invocation: str = "aectl slurm") -> str
     ]
     if sqlite_warning(options):
         lines += ["#", "# WARNING: " + SQLITE_WARNING[0], *("#   " + line for line in SQLITE_WARNING[1:])]
-    # sbatch reads a directive's value as the shell would a word: quoted where it needs to be.
-    lines += [f"#SBATCH {key}={shlex.quote(value)}" if value else f"#SBATCH {key}"
+    lines += [f"#SBATCH {key}={sbatch_quote(value)}" if value else f"#SBATCH {key}"
               for key, value in directives(options)]
     lines += [
         "",
@@ -226,6 +225,43 @@ def render_script(options: ArrayOptions, invocation: str = "aectl slurm") -> str
     return "\n".join(lines)
 
 
+_SBATCH_PLAIN = re.compile(r"^[A-Za-z0-9_@%+=:,./-]+$")
+
+
+def sbatch_quote(value: str) -> str:
+    """``value`` as one word of an #SBATCH line. sbatch's reader is not the shell's: double quotes
+    group a word, a backslash makes the next character literal, an unescaped ``#`` ends the line
+    (single quotes are ordinary characters)."""
+    if _SBATCH_PLAIN.match(value):
+        return value
+    return '"' + re.sub(r'(["\\#])', r"\\\1", value) + '"'
+
+
+def sbatch_words(text: str) -> list[str]:
+    """The words sbatch reads from the rest of an #SBATCH line (the inverse of ``sbatch_quote``)."""
+    words, word, quoted, escaped, started = [], [], False, False, False
+    for char in text:
+        if escaped:
+            word.append(char)
+            escaped = False
+        elif char == "\\":
+            escaped = started = True
+        elif char == '"':
+            quoted, started = not quoted, True
+        elif char == "#":
+            break
+        elif char.isspace() and not quoted:
+            if started:
+                words.append("".join(word))
+            word, started = [], False
+        else:
+            word.append(char)
+            started = True
+    if started:
+        words.append("".join(word))
+    return words
+
+
 def parse_directives(script: str) -> dict[str, str]:
     """The #SBATCH options of a script (before its first command, as sbatch reads them)."""
     found: dict[str, str] = {}
@@ -234,7 +270,7 @@ def parse_directives(script: str) -> dict[str, str]:
         if stripped and not stripped.startswith("#"):
             break
         if stripped.startswith("#SBATCH"):
-            for token in shlex.split(stripped[len("#SBATCH"):]):
+            for token in sbatch_words(stripped[len("#SBATCH"):]):
                 key, _, value = token.partition("=")
                 found[key] = value
     return found
