@@ -125,4 +125,4 @@ def _register_commands() -> None:
 
 def main() -> None:
     _register_commands()
-    app()
+    app()  # AectlGroup.main turns every usage error into one line and an exit status

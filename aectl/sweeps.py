@@ -30,7 +30,7 @@ from sqlalchemy import func, insert, select, update
 from sqlalchemy.engine import Engine
 
 from aectl import queue
-from aectl.config import DEFAULT_RUNS, USER_ERRORS, ConfigError, RunConfig, protocol_for
+from aectl.config import DEFAULT_RUNS, USER_ERRORS, ConfigError, RunConfig, protocol_setting
 from aectl.db import Config, Job, Result, Sweep, SweepMember, db_now, init_schema
 from agents.params import ParamError, param_fields, parse_params
 from agents.registry import get_agent
@@ -38,6 +38,9 @@ from envs.factory import UnknownEnvironment, resolve
 
 PRESETS_DIR = Path(__file__).parent / "presets"
 FALLBACK_RUNS = 10  # an environment the study does not list (a gymnasium id used directly)
+# Jobs a sweep may expand to unless told otherwise (--job-limit): about nine times the whole thesis
+# (115,470), and still a few minutes and a few gigabytes of memory to plan.
+DEFAULT_JOB_LIMIT = 1_000_000
 
 TOP_KEYS = ("name", "description", "runs", "experiments", "include")
 EXPERIMENT_KEYS = ("label", "agent", "env", "runs", "env_id", "env_kwargs", "params", "protocol")
@@ -139,15 +142,21 @@ def resolve_source(source: str | Path) -> tuple[Path, str]:
     raise SweepError(f"{source!r} is neither a sweep file nor a preset (presets: {', '.join(names)})")
 
 
-def load_sweep(source: str | Path) -> SweepSpec:
-    """Read and check a sweep file or preset; raises SweepError naming the file and the key."""
+def load_sweep(source: str | Path, *, included_by: str | None = None) -> SweepSpec:
+    """Read and check a sweep file or preset; raises SweepError naming the file and the key.
+
+    ``included_by``: the file whose ``include`` names this one; such a file may not include others
+    (one level deep), which is checked before it is parsed, so a file including itself is refused.
+    """
     path, shown = resolve_source(source)
     try:
         document = tomllib.loads(path.read_text(encoding="utf-8"))
     except tomllib.TOMLDecodeError as error:
-        raise SweepError(f"{shown}: not valid TOML: {error}") from None
+        raise SweepError(f"{shown}: not valid TOML: {' '.join(str(error).split())}") from None
     except (OSError, UnicodeDecodeError) as error:
         raise SweepError(f"{shown}: cannot read: {error}") from None
+    if included_by is not None and "include" in document:
+        raise SweepError(f"{included_by}: {shown!r} includes other sweeps itself; include those directly")
     is_preset = path.parent.resolve() == PRESETS_DIR.resolve()
     return parse_sweep(document, shown, default_name=path.stem,
                        source=path.stem if is_preset else str(source))
@@ -185,13 +194,7 @@ def _included(names, shown: str) -> list[SweepSpec]:
     """The sweeps an ``include = [...]`` list names (presets or files), one level deep."""
     if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
         raise SweepError(f"{shown}: include: must be a list of preset names or sweep files")
-    specs = []
-    for i, name in enumerate(names):
-        spec = load_sweep(name)
-        if "include" in spec.document:
-            raise SweepError(f"{shown}: include[{i}]: {name!r} includes other sweeps itself; include those directly")
-        specs.append(spec)
-    return specs
+    return [load_sweep(name, included_by=f"{shown}: include[{i}]") for i, name in enumerate(names)]
 
 
 def _parse_experiment(raw: Any, where: str) -> Experiment:
@@ -218,7 +221,7 @@ def _parse_experiment(raw: Any, where: str) -> Experiment:
         raise SweepError(f"{where}.protocol: must be a table")
     for key, value in protocol.items():
         try:
-            protocol_for(env, {key: value})
+            protocol_setting(key, value)
         except USER_ERRORS as error:
             raise SweepError(f"{where}.protocol.{key}: {error}") from None
     _check_param_values(agent_cls, agent, env, params, f"{where}.params")
@@ -316,9 +319,23 @@ def coarsen(table: dict[str, Any], stride: int | None) -> dict[str, Any]:
     return {key: value[::stride] if isinstance(value, list) else value for key, value in table.items()}
 
 
+def _seeds(spec: SweepSpec, experiment: Experiment, runs: int | None) -> int:
+    return runs or experiment.runs or spec.runs or DEFAULT_RUNS.get(experiment.env, FALLBACK_RUNS)
+
+
+def count_jobs(spec: SweepSpec, *, runs: int | None = None, grid_stride: int | None = None) -> int:
+    """The jobs the sweep expands to, at most (a setting reached twice is one), counted without
+    expanding anything: settings times runs, per experiment."""
+    return sum(math.prod(len(value) for value in [*coarsen(e.params, grid_stride).values(),
+                                                  *coarsen(e.env_kwargs, grid_stride).values()]
+                         if isinstance(value, list)) * _seeds(spec, e, runs)
+               for e in spec.experiments)
+
+
 def plan_sweep(spec: SweepSpec, *, runs: int | None = None, train_steps: int | None = None,
                grid_stride: int | None = None, name: str | None = None,
                diagnostics_every: int | None = None,
+               job_limit: int | None = DEFAULT_JOB_LIMIT,
                progress: Callable[[int, int], None] | None = None) -> SweepPlan:
     """Build and validate every RunConfig of the sweep; nothing is written anywhere.
 
@@ -327,6 +344,8 @@ def plan_sweep(spec: SweepSpec, *, runs: int | None = None, train_steps: int | N
     ``grid_stride`` keeps every k-th value of each swept list (see ``coarsen``);
     ``diagnostics_every`` has every run record its training diagnostics every that many steps
     (new configurations too: they record what the others do not, and train bit for bit the same).
+    A sweep of more than ``job_limit`` jobs (None: no limit) is refused before it is expanded: a
+    grid of 10^9 settings would otherwise fill the memory long before it reached a database.
     ``progress(done, total)`` is called after each configuration is built (a large sweep takes a while).
     """
     runs = _positive_int(runs, "--runs")
@@ -335,6 +354,12 @@ def plan_sweep(spec: SweepSpec, *, runs: int | None = None, train_steps: int | N
     diagnostics_every = _positive_int(diagnostics_every, "--diagnostics-every")
     if name is not None and not NAME_PATTERN.match(name):
         raise SweepError(f"--name: must be letters, digits and . _ + -, got {name!r}")
+    if job_limit is not None:
+        jobs = count_jobs(spec, runs=runs, grid_stride=grid_stride)
+        if jobs > job_limit:
+            raise SweepError(f"{spec.source}: the sweep expands to up to {jobs:,} jobs, more than the limit of "
+                             f"{job_limit:,}; pass --job-limit {jobs} to create it anyway, or make it smaller "
+                             "(--runs, --grid-stride, fewer values)")
     members: dict[tuple[str, str], Member] = {}
     total = sum(len(expand_grid(coarsen(experiment.env_kwargs, grid_stride)))
                 * len(expand_grid(coarsen(experiment.params, grid_stride))) for experiment in spec.experiments)
@@ -345,7 +370,7 @@ def plan_sweep(spec: SweepSpec, *, runs: int | None = None, train_steps: int | N
             protocol["train_steps"] = train_steps
         if diagnostics_every is not None:
             protocol["diagnostics_every"] = diagnostics_every
-        seeds = runs or experiment.runs or spec.runs or DEFAULT_RUNS.get(experiment.env, FALLBACK_RUNS)
+        seeds = _seeds(spec, experiment, runs)
         for env_kwargs in expand_grid(coarsen(experiment.env_kwargs, grid_stride)):
             for params in expand_grid(coarsen(experiment.params, grid_stride)):
                 try:

@@ -7,7 +7,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from aectl.commands.common import DbOption, user_errors
+from aectl.commands.common import DbOption, UserError, user_errors
 
 sweep_app = typer.Typer(
     help="Create sweeps from presets or sweep files, and inspect them.\n\n"
@@ -28,6 +28,8 @@ def create(
         "--diagnostics-every", metavar="N",
         help="record every run's training diagnostics (losses, mean Q, ...) every N steps (new configs)")] = None,
     dry_run: Annotated[bool, typer.Option("--dry-run", help="show what would be created and what it would cost; write nothing")] = False,
+    job_limit: Annotated[Optional[int], typer.Option(
+        "--job-limit", metavar="N", help="refuse a sweep of more than N jobs (settings x runs), counted before it is expanded (default 1,000,000)")] = None,
     estimate: EstimateOption = True,
     procs: ProcsOption = 2,
     db: DbOption = None,
@@ -44,10 +46,14 @@ def create(
     from aectl.db import DatabaseError, make_engine, resolve_url
 
     with user_errors():
+        if job_limit is not None and job_limit < 1:
+            raise UserError(f"--job-limit must be at least 1, got {job_limit}")
         spec = sweeps.load_sweep(source)
         with Ticker(f"building the configurations of {spec.name}") as ticker:
             plan = sweeps.plan_sweep(spec, runs=runs, train_steps=train_steps, grid_stride=grid_stride,
-                                     name=name, diagnostics_every=diagnostics_every, progress=ticker)
+                                     name=name, diagnostics_every=diagnostics_every,
+                                     job_limit=sweeps.DEFAULT_JOB_LIMIT if job_limit is None else job_limit,
+                                     progress=ticker)
         groups = plan.groups()
         if dry_run:
             cost = _estimates([plan])[0] if estimate else None
