@@ -30,7 +30,7 @@ from torch.nn import functional as F
 
 from agents.base import Agent, obs_tensor
 from agents.mixture import GaussianMixture, MixturePolicyHead
-from agents.networks import StateActionQ, StateLayer, adam, descend, soft_update
+from agents.networks import MEAN_INITS, StateActionQ, StateLayer, adam, descend, soft_update
 from agents.params import AgentParams, param
 from agents.registry import register
 from agents.replay import Batch
@@ -46,16 +46,20 @@ class ActorCriticParams(AgentParams):
     num_components: int = param(2, low=1, help="mixture components: 2 bimodal, 1 unimodal")
     eval_action: str = param("sample", choices=("sample", "mean"), evaluation=True,
                              help="evaluate with a sampled action, or the heaviest component's mean")
+    mean_init: str = param("hidden", choices=MEAN_INITS,
+                           help="the actor's mean head: 'hidden' initialiser (the original's: components "
+                                "start apart) or 'small' +-3e-3 (all start at the centre)")
 
 
 class MixtureActor(nn.Module):
     """state -> FC 200 -> ReLU -> FC 200 -> ReLU -> Gaussian-mixture heads."""
 
     def __init__(self, obs_dim: int, low: torch.Tensor, high: torch.Tensor, num_components: int,
-                 std_scale: float):
+                 std_scale: float, mean_init: str = "small"):
         super().__init__()
         self.state = StateLayer(obs_dim)
-        self.head = MixturePolicyHead(self.state.out_dim, low, high, num_components, std_scale)
+        self.head = MixturePolicyHead(self.state.out_dim, low, high, num_components, std_scale,
+                                      mean_init=mean_init)
 
     def forward(self, obs: torch.Tensor) -> GaussianMixture:
         return self.head(self.state(obs))
@@ -75,7 +79,7 @@ class ActorCritic(Agent):
     def __init__(self, obs_space, action_space, params: ActorCriticParams, rng: np.random.Generator):
         super().__init__(obs_space, action_space, params, rng)
         self.actor = MixtureActor(self.obs_dim, self.low, self.high, params.num_components,
-                                  ACTOR_STD_SCALE)
+                                  ACTOR_STD_SCALE, params.mean_init)
         self.critic = StateActionQ(self.obs_dim, self.action_dim)
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
         self.actor_optimizer = adam(self.actor.parameters(), params.actor_lr)

@@ -10,7 +10,8 @@ state, keep the top ceil(rho N) by the Expert's value, and raise their log-likel
                 minimise (Q(s, a) - y)^2
                 (variant: a PICNN Expert, concave in a, its Wz clipped to >= 0 after each step)
         Actor:  a_1..a_N ~ pi(.|s);  I = top ceil(rho N) of Q(s, a_i)
-                maximise mean over I of log pi(a_i|s)   (gradient in closed form, backward by hand)
+                maximise mean over I of log max(pi(a_i|s), 1e-30)
+                                          (gradient in closed form, backward by hand)
         soft-update Q_target
 """
 
@@ -29,7 +30,7 @@ from torch.nn import functional as F
 from agents.ascent import ascend_q
 from agents.base import Agent, obs_tensor
 from agents.mixture import GaussianMixture, MixturePolicyHead
-from agents.networks import LateFusionQ, StateLayer, adam, descend, soft_update, step_with
+from agents.networks import MEAN_INITS, LateFusionQ, StateLayer, adam, descend, soft_update, step_with
 from agents.params import AgentParams, param
 from agents.picnn_network import PICNNHead
 from agents.registry import register
@@ -60,18 +61,24 @@ class ActorExpertParams(AgentParams):
     ascent_steps: int = param(10, low=1, help="most gradient-ascent steps on Q")
     ascent_lr: float = param(1e-2, positive=True, help="gradient-ascent step size")
     ascent_tol: float = param(1e-3, low=0.0, help="stop ascent when the mean relative change is below")
+    mean_init: str = param("hidden", choices=MEAN_INITS,
+                           help="the Actor's mean head: 'hidden' initialiser (the original's: components "
+                                "start apart) or 'small' +-3e-3 (all start at the centre)")
+    likelihood_floor: float = param(1e-30, low=0.0, high=1.0,
+                                    help="CCEM fits log max(pi(a|s), floor), as the original's clipped "
+                                         "density: elites below it give no gradient; 0: exact log pi")
 
 
 class ActorExpertNetwork(nn.Module):
     """Actor branch (mixture) and Expert branch (late-fusion Q or PICNN), sharing the first layer or not."""
 
     def __init__(self, obs_dim: int, low: torch.Tensor, high: torch.Tensor, num_components: int,
-                 shared: bool, expert: str = "free"):
+                 shared: bool, expert: str = "free", mean_init: str = "hidden"):
         super().__init__()
         self.actor_state = StateLayer(obs_dim)
         self.expert_state = self.actor_state if shared else StateLayer(obs_dim)
         self.actor = MixturePolicyHead(self.actor_state.out_dim, low, high, num_components,
-                                       ACTOR_STD_SCALE)
+                                       ACTOR_STD_SCALE, mean_init=mean_init)
         self.concave = expert == "picnn"
         if self.concave:
             self.expert = PICNNHead(obs_dim, self.expert_state.out_dim, low, high)
@@ -121,7 +128,8 @@ class ActorExpert(Agent):
     def __init__(self, obs_space, action_space, params: ActorExpertParams, rng: np.random.Generator):
         super().__init__(obs_space, action_space, params, rng)
         self.net = ActorExpertNetwork(self.obs_dim, self.low, self.high, params.num_components,
-                                      shared=params.architecture == "shared", expert=params.expert)
+                                      shared=params.architecture == "shared", expert=params.expert,
+                                      mean_init=params.mean_init)
         self.target = copy.deepcopy(self.net).requires_grad_(False)
         # With a shared first layer both losses train it, each with its own learning rate.
         self.actor_optimizer = adam(self.net.actor_parameters(), params.actor_lr)
@@ -188,7 +196,8 @@ class ActorExpert(Agent):
             # A shared first layer gives the Expert the features just computed for the Actor.
             expert_features = features if net.shared else net.expert_state(obs)
             elites = self.empirical_distribution(obs, samples, expert_features)
-            loss, mixture_gradients = actor.mixture.fit_gradients(elites)   # of -mean log pi(elites)
+            # of -mean log max(pi(elites), floor)
+            loss, mixture_gradients = actor.mixture.fit_gradients(elites, self.params.likelihood_floor)
             gradients: dict = {}
             d_features = net.actor.backward(actor, mixture_gradients, gradients)
             net.actor_state.backward(obs, features, d_features, gradients)

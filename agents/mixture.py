@@ -20,7 +20,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from agents.networks import HIDDEN, hidden_layer, linear_backward, output_layer, relu_backward
+from agents.networks import HIDDEN, hidden_layer, init_means, linear_backward, output_layer, relu_backward
 
 LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
 
@@ -62,9 +62,10 @@ class GaussianMixture:
         return z, log_weights.unsqueeze(-2) - spread
 
     @torch.no_grad()
-    def fit_gradients(self, actions: torch.Tensor) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
-        """The loss L = -mean log pi(a | s) over the B N actions [B, N, D] (fixed targets) and its
-        gradients with respect to the means, log-stds and log-weights, in closed form:
+    def fit_gradients(self, actions: torch.Tensor, floor: float = 0.0
+                      ) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
+        """The loss L = -mean log max(pi(a | s), floor) over the B N actions [B, N, D] (fixed
+        targets) and its gradients with respect to the means, log-stds and log-weights, in closed form:
 
             dL/d mu_k        = -1/(B N) sum_i r_ik z_ik / sigma_k
             dL/d log sigma_k = -1/(B N) sum_i r_ik (z_ik^2 - 1)
@@ -72,18 +73,25 @@ class GaussianMixture:
 
         summed over the N actions a_i of each state, with z_ik = (a_i - mu_k) / sigma_k and r_ik the
         responsibility of component k for a_i (the softmax over k of the per-component
-        log-likelihoods). About a dozen element-wise operations without a graph, where the
-        log-likelihood's graph takes twice as many forward and backward, each costing mostly its
-        own overhead at these sizes.
+        log-likelihoods), and r_ik = 0 for an action whose density is below ``floor``: the floor is
+        flat, so such an action pulls on nothing. ``floor`` = 0: the exact log-likelihood.
+        About a dozen element-wise operations without a graph, where the log-likelihood's graph
+        takes twice as many forward and backward, each costing mostly its own overhead at these sizes.
         """
         z, per_component = self.per_component_log_probs(actions)
         # dL/d(per-component log-likelihood) = -r / (B N)
         d_per_component = torch.softmax(per_component, dim=-1).mul_(-1.0 / (actions.shape[0] * actions.shape[1]))
+        if floor > 0.0:
+            log_density = torch.logsumexp(per_component, dim=-1) - actions.shape[-1] * LOG_SQRT_2PI   # [B, N]
+            log_floor = math.log(floor)
+            d_per_component.mul_((log_density >= log_floor).unsqueeze(-1))
+            loss = -log_density.clamp_min(log_floor).mean()
+        else:
+            loss = actions.shape[-1] * LOG_SQRT_2PI - torch.logsumexp(per_component, dim=-1).mean()
         dz = d_per_component.unsqueeze(-1) * z                                     # [B, N, K, D]
         d_log_weights = d_per_component.sum(1)                                     # [B, K]
         d_means = dz.sum(1).div_(self.stds)                                        # [B, K, D]
         d_log_stds = (dz * z).sum(1).sub_(d_log_weights.unsqueeze(-1))              # [B, K, D]
-        loss = actions.shape[-1] * LOG_SQRT_2PI - torch.logsumexp(per_component, dim=-1).mean()
         return loss, (d_means, d_log_stds, d_log_weights)
 
     def sample(self, n: int) -> torch.Tensor:
@@ -120,7 +128,8 @@ class MixturePolicyHead(nn.Module):
     """
 
     def __init__(self, feature_dim: int, low: torch.Tensor, high: torch.Tensor,
-                 num_components: int = 2, std_scale: float = 1.0, hidden: int = HIDDEN):
+                 num_components: int = 2, std_scale: float = 1.0, hidden: int = HIDDEN,
+                 mean_init: str = "small"):
         super().__init__()
         self.k, self.d = num_components, low.numel()
         self.std_scale = std_scale
@@ -131,6 +140,7 @@ class MixturePolicyHead(nn.Module):
         self.fc = hidden_layer(feature_dim, hidden)
         self.out = output_layer(hidden, 2 * self.k * self.d + self.k)  # means | log-stds | logits
         self.split_sizes = [self.k * self.d, self.k * self.d, self.k]
+        init_means(self.out, self.k * self.d, mean_init)
 
     def forward(self, features: torch.Tensor) -> GaussianMixture:
         return self.mixture(self.layers(features)[1])

@@ -35,11 +35,19 @@ OUTPUT_INIT = 3e-3
 
 def hidden_layer(in_dim: int, out_dim: int = HIDDEN) -> nn.Linear:
     layer = nn.Linear(in_dim, out_dim)
-    bound = math.sqrt(3.0 / in_dim)
-    nn.init.uniform_(layer.weight, -bound, bound)
-    bias_bound = math.sqrt(3.0 / out_dim)
-    nn.init.uniform_(layer.bias, -bias_bound, bias_bound)
+    variance_scaling_(layer.weight, layer.bias)
     return layer
+
+
+@torch.no_grad()
+def variance_scaling_(weight: torch.Tensor, bias: torch.Tensor) -> None:
+    """The study's hidden-layer initialiser, in place: weights [out, in] uniform in +-sqrt(3 / in),
+    biases [out] uniform in +-sqrt(3 / out) (its initialiser takes a vector's length as its fan-in).
+    Also the original's initialiser of the policies' mean heads, given those rows of an output layer."""
+    bound = math.sqrt(3.0 / weight.shape[1])
+    nn.init.uniform_(weight, -bound, bound)
+    bias_bound = math.sqrt(3.0 / bias.shape[0])
+    nn.init.uniform_(bias, -bias_bound, bias_bound)
 
 
 def output_layer(in_dim: int, out_dim: int) -> nn.Linear:
@@ -47,6 +55,24 @@ def output_layer(in_dim: int, out_dim: int) -> nn.Linear:
     nn.init.uniform_(layer.weight, -OUTPUT_INIT, OUTPUT_INIT)
     nn.init.uniform_(layer.bias, -OUTPUT_INIT, OUTPUT_INIT)
     return layer
+
+
+MEAN_INITS = ("hidden", "small")
+
+
+def init_means(out: nn.Linear, rows: int, mean_init: str) -> None:
+    """Initialise the first ``rows`` outputs of a policy's output layer, its means.
+
+    "small": as every output layer, +-3e-3, so that every component starts at the box's centre.
+    "hidden": as the study's code initialised its mean heads, like a hidden layer (weights +-sqrt(3 /
+    fan-in), biases +-sqrt(3 / rows)): the components start apart, placed by the biases where the
+    state features are constant (Bimodal's state is 0). Drawn after the whole layer, so that "small"
+    keeps the random stream, and so the results, of the code before this choice existed.
+    """
+    if mean_init not in MEAN_INITS:
+        raise ValueError(f"mean_init must be one of {', '.join(MEAN_INITS)}, got {mean_init!r}")
+    if mean_init == "hidden":
+        variance_scaling_(out.weight[:rows], out.bias[:rows])
 
 
 class StateLayer(nn.Module):

@@ -14,8 +14,10 @@ same as a temperature of 1 / c. One Q network, no twin; no automatic temperature
         soft-update V_target
     evaluate: a ~ pi(.|s) (thesis default), or squash(m(s)) (Chapter 9)
 
-Networks are 200-200; Q takes the action late. The policy's pre-squash log-std is tanh(.) in
-[-1, 1]. log pi is the exact density of the action in the box: the Gaussian log-density of u
+Networks are 200-200; Q takes the action late. The policy's pre-squash log-std is
+``log_std_scale`` * tanh(.); the original code's scale is 1 (std in [e^-1, e]), where Section 6.2
+states a variance in [e^-4, e^4] (a scale of 2) on Bimodal. Its mean head starts like a hidden
+layer, as in the original code (``mean_init``). log pi is the exact density of the action in the box: the Gaussian log-density of u
 minus log |da/du| = sum_k log(half_range_k (1 - tanh(u_k)^2)). (Leaving out the half-range
 term, as some implementations do, only shifts V by a constant.)
 """
@@ -32,13 +34,13 @@ from torch import nn
 from torch.nn import functional as F
 
 from agents.base import Agent, obs_tensor
-from agents.networks import StateActionQ, StateLayer, adam, descend, hidden_layer, mlp, output_layer, soft_update
+from agents.networks import (MEAN_INITS, StateActionQ, StateLayer, adam, descend, hidden_layer, init_means, mlp,
+                             output_layer, soft_update)
 from agents.params import AgentParams, param
 from agents.registry import register
 from agents.replay import Batch
 from agents.targets import next_state_values
 
-LOG_STD_SCALE = 1.0  # pre-squash log-std = 1.0 * tanh(.), std in [e^-1, e]
 LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
 
 
@@ -50,6 +52,10 @@ class SoftActorCriticParams(AgentParams):
                                 help="rewards times this in the Q target: 1 / temperature (1, 10, 100, 1000)")
     eval_action: str = param("sample", choices=("sample", "mean"), evaluation=True,
                              help="evaluate with a sampled action, or the squashed mean")
+    log_std_scale: float = param(1.0, positive=True, high=5.0,
+                                 help="pre-squash log-std = scale * tanh(.): std in [e^-scale, e^scale]")
+    mean_init: str = param("hidden", choices=MEAN_INITS,
+                           help="the policy's mean head: 'hidden' initialiser (the original's) or 'small' +-3e-3")
 
 
 def squashed_log_prob(u: torch.Tensor, mean: torch.Tensor, log_std: torch.Tensor,
@@ -64,19 +70,22 @@ def squashed_log_prob(u: torch.Tensor, mean: torch.Tensor, log_std: torch.Tensor
 class SquashedGaussianPolicy(nn.Module):
     """state -> FC 200 -> ReLU -> FC 200 -> ReLU -> (mean, log-std) of u; a = squash(u)."""
 
-    def __init__(self, obs_dim: int, low: torch.Tensor, high: torch.Tensor):
+    def __init__(self, obs_dim: int, low: torch.Tensor, high: torch.Tensor, log_std_scale: float = 1.0,
+                 mean_init: str = "small"):
         super().__init__()
+        self.log_std_scale = log_std_scale
         self.register_buffer("center", (high + low) / 2)
         self.register_buffer("half_range", (high - low) / 2)
         self.state = StateLayer(obs_dim)
         self.hidden = hidden_layer(self.state.out_dim)
         self.mean = output_layer(self.hidden.out_features, low.numel())
         self.log_std = output_layer(self.hidden.out_features, low.numel())
+        init_means(self.mean, low.numel(), mean_init)
 
     def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         h = F.relu(F.linear(self.state(obs), self.hidden.weight, self.hidden.bias))
         mean = F.linear(h, self.mean.weight, self.mean.bias)
-        return mean, LOG_STD_SCALE * torch.tanh(F.linear(h, self.log_std.weight, self.log_std.bias))
+        return mean, self.log_std_scale * torch.tanh(F.linear(h, self.log_std.weight, self.log_std.bias))
 
     def squash(self, u: torch.Tensor) -> torch.Tensor:
         return self.center + self.half_range * torch.tanh(u)
@@ -104,7 +113,8 @@ class SoftActorCritic(Agent):
 
     def __init__(self, obs_space, action_space, params: SoftActorCriticParams, rng: np.random.Generator):
         super().__init__(obs_space, action_space, params, rng)
-        self.policy = SquashedGaussianPolicy(self.obs_dim, self.low, self.high)
+        self.policy = SquashedGaussianPolicy(self.obs_dim, self.low, self.high, params.log_std_scale,
+                                             params.mean_init)
         self.q = StateActionQ(self.obs_dim, self.action_dim)
         self.v = mlp(self.obs_dim, 1)
         self.v_target = copy.deepcopy(self.v).requires_grad_(False)

@@ -16,11 +16,12 @@ free, at the price of restricting Q to what m points can express.
     evaluate: a_best(s)
 
 m = 100 control points on Bimodal and 1000 elsewhere. The control points must start spread over
-the action box, or they move together. Their action head is therefore initialised like a hidden
-layer with biases uniform in +-1: on Bimodal, whose state is 0 so that the hidden features vanish,
-the biases alone place the points (tanh(+-1) covers 76% of the box); elsewhere the weights add a
-state-dependent spread without pushing most points into tanh's saturated ends, which the
-original implementation's +-1 weights did.
+the action box, or they move together. ``head_init`` = "uniform" (the default) initialises both
+heads as the original code did: weights uniform in +-1, biases 0; the hidden features (never 0 here,
+their biases are not) times such weights place the points all over the box, many of them in tanh's
+saturated ends, and give the values a spread of several units. "spread" is this code's earlier
+choice: the action head like a hidden layer with biases uniform in +-1 (tanh(+-1) covers 76% of the
+box), the value head +-3e-3.
 """
 
 from __future__ import annotations
@@ -42,27 +43,39 @@ from agents.targets import next_state_values
 
 SMOOTHING_EPS = 1e-5     # keeps a weight finite at a control point
 SMOOTHING_INIT = 3e-3    # learned smoothing logits start near 0, c_i near 1/2
-POINT_BIAS_INIT = 1.0     # spreads the control points over the box at any state
+POINT_BIAS_INIT = 1.0     # "spread": the biases place the control points over the box at any state
+HEAD_WEIGHT_INIT = 1.0    # "uniform": the original's +-1 weights of both heads
 
 
 @dataclasses.dataclass(frozen=True)
 class WireFittingParams(AgentParams):
     expert_lr: float = param(1e-2, positive=True, high=1.0, help="action-value learning rate")
     num_points: int = param(1000, low=1, help="m: control points (wires) per state")
+    head_init: str = param("uniform", choices=("uniform", "spread"),
+                           help="both heads' weights +-1, biases 0 (the original's), or the action head "
+                                "like a hidden layer with +-1 biases and the value head +-3e-3")
 
 
 class WireFittingNetwork(nn.Module):
     """state -> FC 200 -> FC 200 -> m control points (a_i, q_i), and the interpolated Q."""
 
-    def __init__(self, obs_dim: int, low: torch.Tensor, high: torch.Tensor, num_points: int):
+    def __init__(self, obs_dim: int, low: torch.Tensor, high: torch.Tensor, num_points: int,
+                 head_init: str = "uniform"):
         super().__init__()
         self.m, self.d = num_points, low.numel()
         self.register_buffer("center", (high + low) / 2)
         self.register_buffer("half_range", (high - low) / 2)
         self.body = nn.Sequential(hidden_layer(obs_dim), nn.ReLU(), hidden_layer(HIDDEN), nn.ReLU())
-        self.point_actions = hidden_layer(HIDDEN, num_points * self.d)
-        nn.init.uniform_(self.point_actions.bias, -POINT_BIAS_INIT, POINT_BIAS_INIT)
-        self.point_values = output_layer(HIDDEN, num_points)
+        if head_init == "uniform":
+            self.point_actions = nn.Linear(HIDDEN, num_points * self.d)
+            self.point_values = nn.Linear(HIDDEN, num_points)
+            for head in (self.point_actions, self.point_values):
+                nn.init.uniform_(head.weight, -HEAD_WEIGHT_INIT, HEAD_WEIGHT_INIT)
+                nn.init.zeros_(head.bias)
+        else:
+            self.point_actions = hidden_layer(HIDDEN, num_points * self.d)
+            nn.init.uniform_(self.point_actions.bias, -POINT_BIAS_INIT, POINT_BIAS_INIT)
+            self.point_values = output_layer(HIDDEN, num_points)
         self.smoothing_logits = nn.Parameter(torch.empty(num_points).uniform_(-SMOOTHING_INIT, SMOOTHING_INIT))
 
     def wires(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -105,7 +118,7 @@ class WireFitting(Agent):
 
     def __init__(self, obs_space, action_space, params: WireFittingParams, rng: np.random.Generator):
         super().__init__(obs_space, action_space, params, rng)
-        self.net = WireFittingNetwork(self.obs_dim, self.low, self.high, params.num_points)
+        self.net = WireFittingNetwork(self.obs_dim, self.low, self.high, params.num_points, params.head_init)
         self.target = copy.deepcopy(self.net).requires_grad_(False)
         self.optimizer = adam(self.net.parameters(), params.expert_lr)
 
