@@ -319,3 +319,33 @@ def test_pendulum_policy_improves_far_beyond_random(agent, params):
     assert result.eval_means[0] < -900, result.eval_means[0]  # the untrained policy
     last_five = float(np.mean(result.eval_means[-5:]))
     assert last_five > -600 and result.final > -600, (last_five, result.final)
+
+
+@pytest.mark.parametrize("scale", [1.0, 2.0])
+def test_soft_actor_critic_log_std_scale_bounds_the_std(scale):
+    torch.manual_seed(0)
+    env = make_env("Bimodal")
+    agent = SoftActorCritic(env.observation_space, env.action_space,
+                            parse_params(SoftActorCritic.Params, {"log_std_scale": scale}), np.random.default_rng(0))
+    for layer in (agent.policy.hidden, agent.policy.log_std):   # huge pre-activations of both signs
+        torch.nn.init.normal_(layer.weight, std=50.0)
+    _, log_std = agent.policy(torch.randn(256, 1) * 10)
+    assert log_std.min() >= -scale - 1e-6 and log_std.max() <= scale + 1e-6
+    assert log_std.min() < -0.9 * scale and log_std.max() > 0.9 * scale
+
+
+def test_soft_actor_critic_mean_head_starts_like_a_hidden_layer():
+    """The original's mean head: biases +-sqrt(3 / D), so Bimodal's initial mean action is spread
+    over seeds, not 0 for every one; 'small' keeps the +-3e-3 output layer."""
+    env = make_env("Bimodal")
+    means = {}
+    for init in ("hidden", "small"):
+        starts = []
+        for seed in range(8):
+            torch.manual_seed(seed)
+            agent = SoftActorCritic(env.observation_space, env.action_space,
+                                    parse_params(SoftActorCritic.Params, {"mean_init": init}), np.random.default_rng(0))
+            starts.append(float(agent.policy.mean_action(torch.zeros(1, 1))))
+        means[init] = np.array(starts)
+    assert np.abs(means["small"]).max() < 0.05
+    assert np.abs(means["hidden"]).max() > 0.5

@@ -124,6 +124,78 @@ def test_mixture_fit_gradients_are_autograds_of_the_mean_log_likelihood(k, d, st
         torch.testing.assert_close(mine, theirs, rtol=1e-9, atol=1e-12)
 
 
+@pytest.mark.parametrize("k, d", [(1, 1), (2, 3)])
+def test_floored_fit_gradients_are_autograds_of_the_clipped_log_likelihood(k, d):
+    """CCEM's loss as the original computes it, -mean log max(pi(a|s), floor): an action whose
+    density is below the floor pulls on nothing, and the closed form says so exactly as autograd."""
+    torch.manual_seed(6)
+    low, high = -2 * torch.ones(d, dtype=torch.float64), 2 * torch.ones(d, dtype=torch.float64)
+    head = MixturePolicyHead(4, low, high, num_components=k).double()
+    for layer in (head.fc, head.out):
+        torch.nn.init.normal_(layer.weight, std=0.5)
+    features = torch.randn(5, 4, dtype=torch.float64)
+    actions = torch.rand(5, 8, d, dtype=torch.float64) * (high - low) + low
+    params = list(head.parameters())
+    log_density = head(features).log_prob(actions).detach()
+    middle = log_density.flatten().sort().values[19:21]
+    floor = float(middle.mean().exp())          # half the actions below it, half above, none at it
+    assert (log_density < math.log(floor)).any() and (log_density > math.log(floor)).any()
+    mix = head(features)
+    expected_loss = -mix.log_prob(actions).clamp_min(math.log(floor)).mean()
+    expected = torch.autograd.grad(expected_loss, params)
+    mix = head(features)
+    loss, gradients = mix.fit_gradients(actions, floor)
+    torch.testing.assert_close(loss, expected_loss.detach(), rtol=1e-12, atol=1e-12)
+    ours = torch.autograd.grad([mix.means, mix.log_stds, mix.log_weights], params, gradients)
+    for mine, theirs in zip(ours, expected):
+        torch.testing.assert_close(mine, theirs, rtol=1e-9, atol=1e-12)
+    # The actions above the floor alone give the same gradient (scaled by their share of the mean).
+    above = log_density > math.log(floor)
+    exact = torch.autograd.grad(-(head(features).log_prob(actions) * above).sum() / above.numel(), params)
+    for mine, theirs in zip(ours, exact):
+        torch.testing.assert_close(mine, theirs, rtol=1e-9, atol=1e-12)
+
+
+def test_ccem_elites_below_the_likelihood_floor_leave_the_actor_unchanged():
+    """In 8-D every density of the initial actor is far below 1: with the floor at 1 no elite pulls
+    (the original's clipped density in high dimensions), with the exact log-likelihood all do."""
+    from gymnasium import spaces
+    obs_space = spaces.Box(-1.0, 1.0, (3,), dtype=np.float32)
+    action_space = spaces.Box(-1.0, 1.0, (8,), dtype=np.float32)
+    obs = torch.randn(32, 3)
+    moved = {}
+    for floor in (1.0, 0.0):
+        torch.manual_seed(0)
+        agent = ActorExpert(obs_space, action_space, parse_params(ActorExpert.Params, {"likelihood_floor": floor}),
+                            np.random.default_rng(0))
+        before = [p.clone() for p in agent.net.actor_parameters()]
+        agent.update_actor(obs)
+        moved[floor] = any(not torch.equal(p, b) for p, b in zip(agent.net.actor_parameters(), before))
+    assert moved == {1.0: False, 0.0: True}
+
+
+def test_mean_head_initialisers():
+    """'hidden': the original's mean head, like a hidden layer (biases +-sqrt(3 / (K D)) place the
+    components apart at a constant state); 'small': the layer every output layer is, drawn from the
+    same random stream as before the choice existed."""
+    k, d = 2, 2
+    torch.manual_seed(7)
+    small = MixturePolicyHead(4, LOW, HIGH, num_components=k, mean_init="small")
+    torch.manual_seed(7)
+    hidden_layer(4, 200)   # the head's layers in their order of creation: hidden, then output
+    reference = output_layer(200, 2 * k * d + k)
+    assert torch.equal(small.out.weight, reference.weight) and torch.equal(small.out.bias, reference.bias)
+    torch.manual_seed(7)
+    spread = MixturePolicyHead(4, LOW, HIGH, num_components=k, mean_init="hidden")
+    means_w, means_b = spread.out.weight[:k * d], spread.out.bias[:k * d]
+    assert means_w.abs().max() <= math.sqrt(3 / 200) and means_w.abs().max() > 0.9 * math.sqrt(3 / 200)
+    assert means_b.abs().max() <= math.sqrt(3 / (k * d)) and means_b.abs().max() > 0.1
+    # the log-std and weight rows stay small, as the original's
+    assert spread.out.weight[k * d:].abs().max() <= 3e-3 and spread.out.bias[k * d:].abs().max() <= 3e-3
+    with pytest.raises(ValueError, match="mean_init"):
+        MixturePolicyHead(4, LOW, HIGH, mean_init="wide")
+
+
 @pytest.mark.parametrize("std_scale", [1.0, 2.0])
 def test_policy_head_backward_by_hand_is_autograds_bit_for_bit(std_scale):
     torch.manual_seed(5)

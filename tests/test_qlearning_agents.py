@@ -448,3 +448,25 @@ def test_preset_expands_into_valid_configurations(preset):
                                      experiment.get("env_id"))
             ids.add(config.config_id)
     assert len(ids) == PRESET_SIZES[preset]
+
+
+def test_wire_fitting_heads_start_as_the_original_or_spread():
+    """'uniform' (the original's): both heads' weights in +-1, biases 0, so that the points cover
+    the box even at Bimodal's constant state; 'spread': the action head's biases place them."""
+    torch.manual_seed(0)
+    net = WireFittingNetwork(1, LOW, HIGH, num_points=100)
+    for head in (net.point_actions, net.point_values):
+        assert head.weight.abs().max() <= 1.0 and head.weight.abs().max() > 0.9
+        assert torch.equal(head.bias, torch.zeros_like(head.bias))
+    actions, values = net.wires(torch.zeros(1, 1))
+    assert actions.min() < -1.0 and actions.max() > 1.0 and values.std() > 0.2   # "spread": ~1e-3
+    torch.manual_seed(0)
+    spread = WireFittingNetwork(1, LOW, HIGH, num_points=100, head_init="spread")
+    assert spread.point_actions.bias.abs().max() > 0.9 and spread.point_values.weight.abs().max() <= 3e-3
+    with pytest.raises(ParamError, match="head_init"):
+        parse_params(get_agent_params("wire_fitting"), {"head_init": "zeros"})
+
+
+def get_agent_params(key: str):
+    from agents.registry import get_agent
+    return get_agent(key).Params
