@@ -1,7 +1,7 @@
 """Where Bimodal runs end and how fast they get there, per variant, from an aectl database.
 
     python benchmarks/bimodal_outcomes.py --db sqlite:///after.db [--sweep table-a1-settings]
-        [--format md|csv] [--runs-csv runs.csv]
+        [--format md|csv] [--runs-csv runs.csv] [--seeds N]
 
 Per variant (label): the fraction of runs whose final evaluation is at the global peak (>= 1.4;
 the peak is 1.5), at the local peak (0.9 <= final < 1.4; the peak is 1.0) or elsewhere (diverged
@@ -99,6 +99,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--sweep", default=None, help="only this sweep's runs")
     parser.add_argument("--format", choices=("md", "csv"), default="md")
     parser.add_argument("--runs-csv", default=None, help="also write one row per run to this file")
+    parser.add_argument("--seeds", type=int, default=None,
+                        help="only seeds 0 .. SEEDS-1 (to compare databases on the same seeds)")
     args = parser.parse_args(argv)
     try:
         runs = api.runs(args.db, sweep=args.sweep, env="Bimodal")
@@ -106,6 +108,8 @@ def main(argv: list[str] | None = None) -> int:
     except (api.ReportError, DatabaseError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
+    if args.seeds is not None:
+        runs, curves = runs[runs["seed"] < args.seeds], curves[curves["seed"] < args.seeds]
     if runs.empty:
         print("error: no finished Bimodal runs in this selection", file=sys.stderr)
         return 2
