@@ -18,9 +18,9 @@ def test_actor_expert_reaches_the_global_peak_in_most_seeds():
     # of a = +1. Measured over 30 seeds this setting gets there in most runs (see docs/agents.md).
     assert sum(f >= 1.4 for f in finals) >= 3, finals
     # And never ends away from both peaks: within one bump width (0.2) of a peak, where the reward
-    # is at least exp(-1/2) of the peak's. (30 runs of this setting: the lowest final 1.00 with
-    # the current code, 0.84, 0.12 from the local peak, with the code before the closed-form
-    # gradient of docs/performance.md's stage 12; see docs/agents.md.)
+    # is at least exp(-1/2) of the peak's. (Seeds 0-9 with the original's mean-head initialiser:
+    # 8 at the global peak, the lowest final 0.996; 30 runs with the code before it: 26 at the
+    # global peak, the lowest 1.00; docs/results/bimodal-table-a1.)
     assert all(f >= math.exp(-0.5) for f in finals), finals
 
 
