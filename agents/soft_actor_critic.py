@@ -16,8 +16,8 @@ same as a temperature of 1 / c. One Q network, no twin; no automatic temperature
 
 Networks are 200-200; Q takes the action late. The policy's pre-squash log-std is
 ``log_std_scale`` * tanh(.); the original code's scale is 1 (std in [e^-1, e]), where Section 6.2
-states a variance in [e^-4, e^4] (a scale of 2) on Bimodal. Its mean head starts like a hidden
-layer, as in the original code (``mean_init``). log pi is the exact density of the action in the box: the Gaussian log-density of u
+states a variance in [e^-4, e^4] (a scale of 2) on Bimodal. Its mean head starts small (+-3e-3);
+the original code's hidden-layer initialiser is ``mean_init = "hidden"``. log pi is the exact density of the action in the box: the Gaussian log-density of u
 minus log |da/du| = sum_k log(half_range_k (1 - tanh(u_k)^2)). (Leaving out the half-range
 term, as some implementations do, only shifts V by a constant.)
 """
@@ -54,8 +54,11 @@ class SoftActorCriticParams(AgentParams):
                              help="evaluate with a sampled action, or the squashed mean")
     log_std_scale: float = param(1.0, positive=True, high=5.0,
                                  help="pre-squash log-std = scale * tanh(.): std in [e^-scale, e^scale]")
-    mean_init: str = param("hidden", choices=MEAN_INITS,
-                           help="the policy's mean head: 'hidden' initialiser (the original's) or 'small' +-3e-3")
+    # "small" by measurement, against the original's "hidden": with "hidden" SAC did not learn
+    # Pendulum by step 3000 (seed 0: -1322, against -165 with "small") and fell on Bimodal (mean
+    # action, seeds 0-9: 3 of 10 at the global peak against 6); docs/departures.md.
+    mean_init: str = param("small", choices=MEAN_INITS,
+                           help="the policy's mean head: 'small' +-3e-3, or 'hidden' initialiser (the original's)")
 
 
 def squashed_log_prob(u: torch.Tensor, mean: torch.Tensor, log_std: torch.Tensor,

@@ -329,14 +329,21 @@ def test_soft_actor_critic_log_std_scale_bounds_the_std(scale):
                             parse_params(SoftActorCritic.Params, {"log_std_scale": scale}), np.random.default_rng(0))
     for layer in (agent.policy.hidden, agent.policy.log_std):   # huge pre-activations of both signs
         torch.nn.init.normal_(layer.weight, std=50.0)
-    _, log_std = agent.policy(torch.randn(256, 1) * 10)
+    obs = torch.randn(256, 1) * 10
+    _, high = agent.policy(obs)
+    with torch.no_grad():
+        agent.policy.log_std.weight.neg_()                       # the same pre-activations, negated
+        agent.policy.log_std.bias.neg_()
+    _, low = agent.policy(obs)
+    log_std = torch.cat([high, low])
     assert log_std.min() >= -scale - 1e-6 and log_std.max() <= scale + 1e-6
     assert log_std.min() < -0.9 * scale and log_std.max() > 0.9 * scale
 
 
-def test_soft_actor_critic_mean_head_starts_like_a_hidden_layer():
-    """The original's mean head: biases +-sqrt(3 / D), so Bimodal's initial mean action is spread
-    over seeds, not 0 for every one; 'small' keeps the +-3e-3 output layer."""
+def test_soft_actor_critic_mean_head_starts_small_or_like_a_hidden_layer():
+    """'small' (the default): the +-3e-3 output layer, every seed's initial mean action near 0;
+    'hidden' (the original's): biases +-sqrt(3 / D), so the initial mean action is spread over seeds."""
+    assert SoftActorCritic.Params().mean_init == "small"
     env = make_env("Bimodal")
     means = {}
     for init in ("hidden", "small"):
