@@ -176,6 +176,17 @@ STATUS = [
     case("status-unknown-sweep", "status --sweep nosuch", "nosuch"),
 ]
 
+# Each is refused before the server listens: a case that got through would serve until its timeout.
+DASHBOARD = [
+    *on_every_damaged_database("dashboard", "dashboard --port 0"),
+    case("dashboard-port-high", "dashboard --port 70000", "--port"),
+    case("dashboard-port-negative", "dashboard --port -1", "--port"),
+    case("dashboard-port-word", "dashboard --port http", "--port"),
+    case("dashboard-refresh-zero", "dashboard --refresh 0", "--refresh"),
+    case("dashboard-refresh-nan", "dashboard --refresh nan", "--refresh"),
+    case("dashboard-refresh-word", "dashboard --refresh often", "--refresh"),
+]
+
 FIGURE_OUTPUTS = [("dir", "--out sub.png", "directory"), ("no-dir", "--out gone/x.png", "no directory"),
                   ("suffix", "--out x.txt", ".png"), ("proc", "--out /proc/x.png", "/proc")]
 
@@ -279,8 +290,8 @@ GLOBAL = [
     case("unknown-global-option", "--verbose status", "--verbose"),
 ]
 
-CASES = [*SWEEP_FILES, *CREATE_OPTIONS, *SWEEP_COMMANDS, *WORKER, *STATUS, *REPORTS, *EXPORT, *RETRY,
-         *SLURM, *DB, *GLOBAL]
+CASES = [*SWEEP_FILES, *CREATE_OPTIONS, *SWEEP_COMMANDS, *WORKER, *STATUS, *DASHBOARD, *REPORTS, *EXPORT,
+         *RETRY, *SLURM, *DB, *GLOBAL]
 
 
 # -- the databases ---------------------------------------------------------------------------------
