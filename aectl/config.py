@@ -52,17 +52,20 @@ OPTIONAL_PROTOCOL = ("diagnostics_every",)
 # allocates more than a machine has (evaluation episodes are built side by side; the replay buffer is
 # allocated whole, up to the training length).
 PROTOCOL_LIMITS = {"train_steps": 10**9, "eval_every": 10**9, "eval_episodes": 10_000,
-                   "batch_size": 100_000, "buffer_size": 10**8}
+                   "batch_size": 100_000, "buffer_size": 10**8, "diagnostics_every": 10**9}
 
 
 def protocol_setting(key: str, value: Any) -> int:
-    """One protocol setting checked on its own: a known key, a whole number from 1 to its limit."""
-    if key not in PROTOCOL_DEFAULTS:
+    """One protocol setting checked on its own: a known key, a whole number from 1 (from 0, off, for
+    an optional setting) to its limit."""
+    optional = key in OPTIONAL_PROTOCOL
+    if key not in PROTOCOL_DEFAULTS and not optional:
         known = ", ".join((*PROTOCOL_DEFAULTS, *OPTIONAL_PROTOCOL))
         raise ConfigError(f"unknown protocol setting {key!r} (known: {known})")
     if (isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value)
-            or int(value) != value or value < 1):
-        raise ConfigError(f"protocol setting {key} must be a positive integer, got {value!r}")
+            or int(value) != value or value < (0 if optional else 1)):
+        kind = "a non-negative integer (0: off)" if optional else "a positive integer"
+        raise ConfigError(f"protocol setting {key} must be {kind}, got {value!r}")
     if value > PROTOCOL_LIMITS[key]:
         raise ConfigError(f"protocol setting {key} must be at most {PROTOCOL_LIMITS[key]:,}, got {value!r}")
     return int(value)
@@ -71,16 +74,11 @@ def protocol_setting(key: str, value: Any) -> int:
 def protocol_for(env: str, overrides: dict[str, Any] | None = None) -> dict[str, int]:
     protocol = {**PROTOCOL_DEFAULTS, **ENV_PROTOCOLS.get(env, {})}
     for key, value in (overrides or {}).items():
-        if key in OPTIONAL_PROTOCOL:
-            if (isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value)
-                    or int(value) != value or value < 0):
-                raise ConfigError(f"protocol setting {key} must be a non-negative integer (0: off), got {value!r}")
-            if value == 0:
-                protocol.pop(key, None)
-            else:
-                protocol[key] = int(value)
-            continue
-        protocol[key] = protocol_setting(key, value)
+        value = protocol_setting(key, value)
+        if key in OPTIONAL_PROTOCOL and value == 0:
+            protocol.pop(key, None)
+        else:
+            protocol[key] = value
     if protocol["batch_size"] >= protocol["train_steps"]:
         # Updates start once the buffer holds more than one batch: such a run would never train.
         raise ConfigError(f"protocol batch_size ({protocol['batch_size']}) must be smaller than train_steps "

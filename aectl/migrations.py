@@ -29,7 +29,7 @@ from sqlalchemy import inspect, select, update
 from sqlalchemy.engine import Connection, Engine
 from sqlalchemy.schema import CreateColumn
 
-from aectl.db import SCHEMA_VERSION, Base, DatabaseError, SchemaInfo, _first_line, schema_lock
+from aectl.db import SCHEMA_VERSION, Base, DatabaseError, SchemaInfo, _first_line, check_schema, schema_lock
 
 # Columns each version added to a table that existed before it: (table, column) of the metadata.
 ADDED_COLUMNS: dict[int, tuple[tuple[str, str], ...]] = {
@@ -59,10 +59,14 @@ def upgrade(engine: Engine) -> Upgrade:
             if version > SCHEMA_VERSION:
                 raise DatabaseError(f"the database was created by a newer aectl (schema {version}, this "
                                     f"aectl understands up to {SCHEMA_VERSION}); upgrade aectl")
-            tables = _create_missing_tables(conn)
-            columns = _add_missing_columns(conn)
-            conn.execute(update(SchemaInfo).where(SchemaInfo.key == "schema_version")
-                         .values(value=str(SCHEMA_VERSION)))
+            tables, columns = (), ()
+            if version < SCHEMA_VERSION:
+                tables = _create_missing_tables(conn)
+                columns = _add_missing_columns(conn)
+                conn.execute(update(SchemaInfo).where(SchemaInfo.key == "schema_version")
+                             .values(value=str(SCHEMA_VERSION)))
+        if version == SCHEMA_VERSION:
+            check_schema(engine)  # nothing to migrate; a table missing at this version is damage
     except DatabaseError:
         raise
     except Exception as error:
@@ -78,7 +82,11 @@ def _locked_version(conn: Connection) -> int:
                            .with_for_update()).scalar()
     if version is None:
         raise DatabaseError(f"{conn.engine.url!r} has no aectl schema version; run `aectl db init`")
-    return int(version)
+    try:
+        return int(version)
+    except ValueError:
+        raise DatabaseError(f"{conn.engine.url!r} records schema version {version!r}, which is not a number: "
+                            "the database is damaged or not aectl's") from None
 
 
 def _create_missing_tables(conn: Connection) -> tuple[str, ...]:

@@ -136,7 +136,7 @@ def test_env_and_agent_names_ignore_case_where_one_name_matches():
 def test_env_option_finds_the_environment_whatever_its_case(cli, tmp_path):
     """`--env bimodal` selects the Bimodal runs: best-params says what it found under that name."""
     db = f"sqlite:///{tmp_path / 'case.db'}"
-    created = cli("sweep", "create", "bimodal-ae", "--runs", "1", "--train-steps", "10", "--grid-stride", "4",
+    created = cli("sweep", "create", "bimodal-ae", "--runs", "1", "--train-steps", "40", "--grid-stride", "4",
                   "--db", db)
     assert created.exit_code == 0, created.output
     lower, exact = (one_line_error(cli("best-params", "--env", env, "--db", db)) for env in ("bimodal", "Bimodal"))

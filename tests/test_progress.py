@@ -91,6 +91,7 @@ actor_lr = [1e-3, 5e-3, 1e-2, 5e-2]
 [experiments.protocol]
 train_steps = 20
 eval_every = 10
+batch_size = 8
 
 [[experiments]]
 label = "dear"
@@ -99,6 +100,7 @@ env = "Bimodal"
 [experiments.protocol]
 train_steps = 20
 eval_every = 10
+batch_size = 8
 """
 
 
