@@ -219,14 +219,24 @@ def test_the_python_api_gives_the_diagnostics_with_each_runs_keys(finished):
            sorted(row for row in diagnostics if row[0] in ddpg_jobs)
 
 
-def test_a_database_from_before_the_diagnostics_table_still_exports(finished, tmp_path):
+def test_a_database_from_before_the_diagnostics_table_is_upgraded_then_exports(finished, tmp_path):
+    """Schema 1 had no diagnostics table: it is refused in one line until `aectl db upgrade` adds it."""
+    from aectl import migrations
+    from aectl.db import DatabaseError, make_engine
+
     _, url = finished
     old = tmp_path / "old.db"
     old.write_bytes(Path(url.split(":///", 1)[1]).read_bytes())
     engine = create_engine(f"sqlite:///{old}")
     with engine.begin() as conn:
         conn.exec_driver_sql("DROP TABLE diagnostics")
+        conn.exec_driver_sql("UPDATE schema_info SET value = '1' WHERE key = 'schema_version'")
     engine.dispose()
+    with pytest.raises(DatabaseError, match="aectl db upgrade"):
+        open_database(f"sqlite:///{old}")
+    writer = make_engine(f"sqlite:///{old}")
+    assert migrations.upgrade(writer).tables == ("diagnostics",)
+    writer.dispose()
     engine = open_database(f"sqlite:///{old}")
     try:
         written = export(engine, tmp_path / "out")
