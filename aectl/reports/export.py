@@ -207,6 +207,17 @@ def _with_job_keys(frame: pd.DataFrame, jobs: pd.DataFrame, columns: list[str], 
 
 
 # -- writing -------------------------------------------------------------------------------------
+def runs_to_export(engine: Engine, out_dir: str | os.PathLike, selection: Selection) -> tuple[Path, pd.DataFrame]:
+    """The directory an export writes into (one, or not there yet) and the selection's finished runs."""
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise ReportError(f"cannot export to {str(out)!r}: it is a file, not a directory")
+    runs = runs_frame(engine, selection)
+    if runs.empty:
+        raise ReportError(f"no finished runs for {selection.describe()} yet; nothing to export")
+    return out, runs
+
+
 def export(engine: Engine, out_dir: str | os.PathLike, fmt: str = "csv", selection: Selection = Selection(),
            tables: Iterable[str] = TABLES, on_table: Callable[[str, Path, int], None] | None = None) -> dict[str, tuple[Path, int]]:
     """Write the chosen tables as ``runs.csv`` (or ``.parquet``) and so on under ``out_dir``.
@@ -222,12 +233,7 @@ def export(engine: Engine, out_dir: str | os.PathLike, fmt: str = "csv", selecti
         raise ReportError(f"unknown table {unknown[0]!r}; choose from {', '.join(TABLES)}")
     if fmt == "parquet":
         _require_pyarrow()
-    out = Path(out_dir)
-    if out.exists() and not out.is_dir():
-        raise ReportError(f"cannot export to {str(out)!r}: it is a file, not a directory")
-    runs = runs_frame(engine, selection)
-    if runs.empty:
-        raise ReportError(f"no finished runs for {selection.describe()} yet; nothing to export")
+    out, runs = runs_to_export(engine, out_dir, selection)
     out.mkdir(parents=True, exist_ok=True)
     written = {}
     for table in tables:

@@ -31,8 +31,9 @@ import numpy as np
 import pandas as pd
 from sqlalchemy.engine import Engine
 
-from aectl.reports.data import ReportError, Selection
-from aectl.reports.export import (RUN_COLUMNS, iter_diagnostics, iter_episodes, iter_evaluations, runs_frame)
+from aectl.reports.data import Selection
+from aectl.reports.export import (RUN_COLUMNS, iter_diagnostics, iter_episodes, iter_evaluations,
+                                  runs_to_export)
 from aectl.reports.tfevents import write_event_file
 
 EVENT_FILE = "events.out.tfevents.aectl"   # TensorBoard reads every file whose name has "tfevents"
@@ -42,12 +43,7 @@ MAX_SETTING_CHARS = 120
 def export_tensorboard(engine: Engine, out_dir: str | os.PathLike, selection: Selection = Selection(),
                        on_run: Callable[[Path], None] | None = None) -> tuple[int, int]:
     """Write one event file per finished job of the selection; returns (runs, scalar values)."""
-    out = Path(out_dir)
-    if out.exists() and not out.is_dir():
-        raise ReportError(f"cannot export to {str(out)!r}: it is a file, not a directory")
-    runs = runs_frame(engine, selection)
-    if runs.empty:
-        raise ReportError(f"no finished runs for {selection.describe()} yet; nothing to export")
+    out, runs = runs_to_export(engine, out_dir, selection)
     directories = run_directories(runs)
     jobs = runs.drop_duplicates("job_id").set_index("job_id")
     written = values = 0
