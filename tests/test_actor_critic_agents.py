@@ -352,7 +352,7 @@ def test_soft_actor_critic_mean_head_starts_small_or_like_a_hidden_layer():
             torch.manual_seed(seed)
             agent = SoftActorCritic(env.observation_space, env.action_space,
                                     parse_params(SoftActorCritic.Params, {"mean_init": init}), np.random.default_rng(0))
-            starts.append(float(agent.policy.mean_action(torch.zeros(1, 1))))
+            starts.append(float(agent.policy.mean_action(torch.zeros(1, 1)).detach()))
         means[init] = np.array(starts)
     assert np.abs(means["small"]).max() < 0.05
     assert np.abs(means["hidden"]).max() > 0.5
