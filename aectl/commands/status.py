@@ -50,13 +50,14 @@ def status(
     print_status(snapshot, sweep)
 
 
-def read_status(engine, sweep: str | None, reader=None) -> dict:
-    """Everything status shows, as plain data (``--json`` prints it as it is)."""
+def read_status(engine, sweep: str | None, reader=None, groups: list[dict] | None = None) -> dict:
+    """Everything status shows, as plain data (``--json`` prints it as it is); ``groups``: the
+    sweep's rows of ``queue.group_counts`` when the caller has them already."""
     from aectl import progress, queue
 
     reader = reader or progress.ProgressReader(engine, sweep)
     now = reader.read()
-    return {"groups": queue.group_counts(engine, sweep), "totals": now.counts,
+    return {"groups": queue.group_counts(engine, sweep) if groups is None else groups, "totals": now.counts,
             "running": [{**dataclasses.asdict(job), "host": job.host} for job in now.running],
             "throughput": progress.throughput(engine, sweep),
             "eta": {"eta_s": now.eta_s, "workers": now.workers, "pace": now.pace, "uncosted": now.uncosted}}

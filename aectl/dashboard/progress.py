@@ -29,7 +29,7 @@ def sweeps_overview(engine: Engine) -> dict[str, Any]:
         groups.setdefault(group["sweep"], []).append(group)
     sweeps = []
     for name, mine in groups.items():
-        snapshot = read_status(engine, name)
+        snapshot = read_status(engine, name, groups=mine)  # its rows of the counts read above
         totals, speed = snapshot["totals"], snapshot["throughput"]
         speed["eta_s"] = snapshot["eta"]["eta_s"]  # the cost model's ETA, as `aectl status` prints it
         sweeps.append({"name": name, "groups": mine, "totals": totals, "jobs": sum(totals.values()),
