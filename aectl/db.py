@@ -287,12 +287,6 @@ def schema_lock(engine: Engine) -> Iterator[Connection]:
             yield conn
 
 
-def has_table(bind, model) -> bool:
-    """Whether the database holds ``model``'s table: one made before that table existed lacks it
-    until `aectl db upgrade` adds it, and commands that only read must still work there."""
-    return inspect(bind).has_table(model.__tablename__)
-
-
 def check_schema(engine: Engine) -> None:
     """Raise DatabaseError unless the database holds a schema this aectl understands."""
     try:

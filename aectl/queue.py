@@ -34,7 +34,7 @@ from sqlalchemy import String, and_, case, cast, exists, func, insert, select, u
 from sqlalchemy.engine import Connection, Engine
 
 from aectl.db import (JOB_STATES, Config, DatabaseError, Diagnostic, Evaluation, Job, Result, Sweep,
-                      SweepMember, begin_immediate, check_schema, db_now, has_table, make_engine, pack,
+                      SweepMember, begin_immediate, check_schema, db_now, make_engine, pack,
                       resolve_url)
 
 DEFAULT_LEASE_S = 300.0
@@ -332,11 +332,9 @@ def requeue(engine: Engine, *, failed: bool = True, diverged: bool = False, swee
             # (SQLite holds the write lock since BEGIN IMMEDIATE).
             ids[kind] = ([] if condition is None else
                          list(conn.execute(select(jobs.c.id).where(condition).with_for_update()).scalars()))
-        diagnostics = has_table(conn, Diagnostic)
         for part in chunks(ids["diverged"]):
             conn.execute(Evaluation.__table__.delete().where(Evaluation.job_id.in_(part)))
-            if diagnostics:
-                conn.execute(Diagnostic.__table__.delete().where(Diagnostic.job_id.in_(part)))
+            conn.execute(Diagnostic.__table__.delete().where(Diagnostic.job_id.in_(part)))
             conn.execute(Result.__table__.delete().where(Result.job_id.in_(part)))
         for kind, state in (("failed", "failed"), ("diverged", "done")):
             counts[kind] = 0

@@ -27,7 +27,7 @@ import pandas as pd
 from sqlalchemy import and_, select
 from sqlalchemy.engine import Engine
 
-from aectl.db import Config, Diagnostic, Evaluation, Job, Result, Sweep, SweepMember, has_table, unpack
+from aectl.db import Config, Diagnostic, Evaluation, Job, Result, Sweep, SweepMember, unpack
 from aectl.reports.data import ReportError, Selection, _filters
 
 EXPORT_FORMATS = ("csv", "parquet")
@@ -144,11 +144,9 @@ def iter_evaluations(engine: Engine, runs: pd.DataFrame, chunk: int = JOB_CHUNK)
 
 
 def iter_diagnostics(engine: Engine, runs: pd.DataFrame, chunk: int = JOB_CHUNK) -> Iterator[pd.DataFrame]:
-    """The training diagnostics of the runs' jobs (none for a run that recorded none, and none at
-    all in a database made before the table existed), a DataFrame per chunk of jobs."""
-    with engine.connect() as conn:
-        recorded = has_table(conn, Diagnostic)
-    yield from _iter_rows(engine, runs if recorded else runs.iloc[:0], chunk,
+    """The training diagnostics of the runs' jobs (none for a run that recorded none), a DataFrame
+    per chunk of jobs."""
+    yield from _iter_rows(engine, runs, chunk,
                           (Diagnostic.job_id, Diagnostic.step, Diagnostic.name, Diagnostic.value),
                           (Diagnostic.job_id, Diagnostic.step, Diagnostic.name), DIAGNOSTIC_COLUMNS,
                           {"step": "int64", "name": object, "value": float})
