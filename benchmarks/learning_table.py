@@ -2,6 +2,7 @@
 
     python benchmarks/learning_table.py --db sqlite:///pendulum.db --env Pendulum
         [--sweep NAME] [--at 2500 5000] [--format md|csv] [--runs-csv runs.csv]
+        [--earlier-runs earlier.csv]
 
 Per variant (label) of one environment: the number of runs (and how many diverged); the final
 evaluation (the mean return of the last evaluation point); the end of the smoothed curve (the
@@ -9,7 +10,9 @@ mean of each run's last 10 evaluation points, what the last point of a thesis fi
 by a moving average of 10 shows); the selection score (the mean over all evaluation points,
 aectl/reports/selection.py, a diverged run scoring -inf); and the evaluation at the steps given
 by ``--at``. Each is the mean over runs ± its standard error (ddof 1). ``--runs-csv`` writes one
-row per run. Everything is read through aectl.api, read-only.
+row per run. ``--earlier-runs`` adds the rows of such a file, written from another database (runs
+of the same sweep made elsewhere), to the database's; a (label, seed) in both is an error.
+Everything is read through aectl.api, read-only.
 """
 
 from __future__ import annotations
@@ -90,6 +93,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="also the evaluation at these training steps")
     parser.add_argument("--format", choices=("md", "csv"), default="md")
     parser.add_argument("--runs-csv", default=None, help="also write one row per run to this file")
+    parser.add_argument("--earlier-runs", default=None, metavar="CSV",
+                        help="add the runs of a --runs-csv file written from another database")
     args = parser.parse_args(argv)
     try:
         runs = api.runs(args.db, sweep=args.sweep, env=args.env)
@@ -101,6 +106,15 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: no finished {args.env} runs in this selection", file=sys.stderr)
         return 2
     table = per_run(runs, curves, args.at)
+    if args.earlier_runs:
+        earlier = pd.read_csv(args.earlier_runs)
+        twice = set(zip(earlier["label"], earlier["seed"])) & set(zip(table["label"], table["seed"]))
+        if twice:
+            print(f"error: runs in both the database and {args.earlier_runs}: {sorted(twice)}",
+                  file=sys.stderr)
+            return 2
+        table = (pd.concat([earlier[table.columns], table]).sort_values(["label", "seed"])
+                 .reset_index(drop=True))
     result = summary(table, args.at)
     if args.format == "md":
         print(markdown(result, args.at, args.env), end="")
