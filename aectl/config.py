@@ -19,6 +19,7 @@ from typing import Any
 from agents.base import IncompatibleEnvironment
 from agents.params import ParamError, evaluation_choices, parse_params
 from agents.registry import UnknownAgent, get_agent
+from agents.stacked import stackable, stackable_agents
 from envs.checks import probe
 from envs.factory import UnknownEnvironment, resolve
 
@@ -45,14 +46,17 @@ PROTOCOL_DEFAULTS = {"train_steps": 10_000, "eval_every": 100, "eval_episodes": 
 # Settings that are off (0) unless given, and then absent from the protocol, so a configuration
 # that does not use them has the id it would have without them. diagnostics_every: record the
 # agent's training diagnostics every N steps (docs/reports.md#training-diagnostics-and-tensorboard).
-OPTIONAL_PROTOCOL = ("diagnostics_every",)
+# group_width: train with the group engine at this width (aectl/group_runner.py), whose numbers
+# depend on the width; runs of one kind then share a group.
+OPTIONAL_PROTOCOL = ("diagnostics_every", "group_width")
 
 
 # The largest value of each protocol setting: beyond these a run cannot end in any useful time, or
 # allocates more than a machine has (evaluation episodes are built side by side; the replay buffer is
 # allocated whole, up to the training length).
 PROTOCOL_LIMITS = {"train_steps": 10**9, "eval_every": 10**9, "eval_episodes": 10_000,
-                   "batch_size": 100_000, "buffer_size": 10**8, "diagnostics_every": 10**9}
+                   "batch_size": 100_000, "buffer_size": 10**8, "diagnostics_every": 10**9,
+                   "group_width": 1024}
 
 
 def protocol_setting(key: str, value: Any) -> int:
@@ -112,7 +116,11 @@ class RunConfig:
         parsed = parse_params(agent_cls.Params, raw, owner=agent)
         obs_space, action_space = _spaces(env, gym_id, json.dumps(env_kwargs, sort_keys=True))
         agent_cls.check_environment(obs_space, action_space, parsed)
-        return cls(agent, env, gym_id, env_kwargs, dataclasses.asdict(parsed), protocol_for(env, protocol))
+        checked_protocol = protocol_for(env, protocol)
+        if checked_protocol.get("group_width") and not stackable(agent):
+            raise ConfigError(f"protocol group_width: the group engine does not train {agent!r} yet "
+                              f"(it trains {', '.join(stackable_agents())})")
+        return cls(agent, env, gym_id, env_kwargs, dataclasses.asdict(parsed), checked_protocol)
 
     @classmethod
     def from_dict(cls, data: dict) -> "RunConfig":

@@ -52,9 +52,13 @@ class Evaluations:
         """The configurations whose run is still going (not diverged)."""
         return [member for member in self.members if not member.result.diverged]
 
-    def evaluate(self, agent: Agent, step: int, should_stop: Callable[[], bool] | None = None) -> None:
-        """Every live configuration's evaluation of ``agent`` at training step ``step``."""
+    def evaluate(self, agent: Agent, step: int, should_stop: Callable[[], bool] | None = None,
+                 members: Sequence[Evaluated] | None = None) -> None:
+        """Every live configuration's evaluation of ``agent`` at training step ``step`` (of those
+        among ``members``, if given)."""
         for member in self.live():
+            if members is not None and member not in members:
+                continue
             try:
                 with agent.evaluating_as(member.params):
                     mean, std = member.evaluate(agent, should_stop)

@@ -175,6 +175,45 @@ def claim_variants(engine: Engine, job: ClaimedJob, config_ids: Iterable[str],
             for row in rows]
 
 
+def pending_configs(engine: Engine, sweep: str | None = None) -> dict[str, str]:
+    """config id -> spec of every configuration with a pending job (in ``sweep``)."""
+    pending = select(jobs.c.config_id).where(jobs.c.state == "pending")
+    if sweep is not None:
+        pending = pending.where(in_sweep(jobs, sweep))
+    with engine.connect() as conn:
+        rows = conn.execute(select(Config.id, Config.spec).where(Config.id.in_(pending.distinct()))).all()
+    return dict(rows)
+
+
+def claim_another(engine: Engine, job: ClaimedJob, config_ids: Iterable[str],
+                  lease_s: float = DEFAULT_LEASE_S, sweep: str | None = None,
+                  exclude: Iterable[int] = ()) -> ClaimedJob | None:
+    """One more pending job of ``config_ids`` (lowest seed first, none of ``exclude``) for ``job``'s
+    worker, to train in one group with it (aectl/group_runner.py), or None.
+
+    Claimed as ``claim`` claims (an attempt counted, a lease, its own fence, rows other claimers
+    hold skipped on PostgreSQL); None also when the pick was taken by another worker meanwhile.
+    """
+    ids = list(config_ids)
+    if not ids:
+        return None
+    candidate = jobs.alias("candidate")
+    pick = select(candidate.c.id).where(candidate.c.state == "pending", candidate.c.config_id.in_(ids),
+                                        candidate.c.id.not_in(list(exclude)))
+    if sweep is not None:
+        pick = pick.where(in_sweep(candidate, sweep))
+    locked_pick = pick.order_by(candidate.c.seed, candidate.c.id).limit(1).with_for_update(skip_locked=True)
+    statement = (update(jobs).where(jobs.c.id == locked_pick.scalar_subquery(), jobs.c.state == "pending")
+                 .values(**_claimed_by(job.worker, lease_s))
+                 .returning(jobs.c.id, jobs.c.config_id, jobs.c.seed, jobs.c.attempts))
+    with write_transaction(engine) as conn:
+        row = conn.execute(statement).first()
+        if row is None:
+            return None
+        spec = conn.execute(select(Config.spec).where(Config.id == row.config_id)).scalar_one()
+    return ClaimedJob(row.id, row.config_id, row.seed, row.attempts, job.worker, spec)
+
+
 def reclaim_expired(engine: Engine, max_attempts: int = DEFAULT_MAX_ATTEMPTS) -> tuple[int, int]:
     """Expired running jobs back to pending, or to failed once ``max_attempts`` are used up.
 

@@ -176,36 +176,55 @@ class Run:
 
     def step(self) -> None:
         """Training step t + 1: act, store, update, handle the episode's end, evaluate on schedule."""
-        proto, buffer, agent = self.protocol, self.buffer, self.agent
-        t = self.t + 1
         assert self.obs is not None, "a run steps after begin()"
-        action = agent.act(self.obs)
+        transition = self.take(self.agent.act(self.obs))
+        if self.ready_to_learn():
+            loss = self.update(self.buffer.sample(self.protocol["batch_size"]), self.t)
+            if not math.isfinite(loss):
+                raise Diverged("non-finite loss")
+        self.end_step(*transition)
+
+    # The phases of a step, which the group engine (aectl/group_runner.py) calls for each member
+    # around one update of all members together.
+    def take(self, action: np.ndarray) -> tuple[np.ndarray, bool, bool]:
+        """Step the environment with ``action`` and store the transition; returns (next observation,
+        terminated, truncated) for ``end_step``."""
         if not finite(action):
             raise Diverged("non-finite action")
         next_obs, step_reward, terminated, truncated, _ = self.env.step(action)
         reward = float(step_reward)
-        buffer.add(self.obs, action, reward, next_obs, terminated)
-        self.t = t
-        self.evaluations.took_step(t)
+        self.buffer.add(self.obs, action, reward, next_obs, terminated)
+        self.t += 1
+        self.evaluations.took_step(self.t)
         self.episode_return += reward
         self.episode_length += 1
-        if len(buffer) > proto["batch_size"]:
-            loss = self.update(buffer.sample(proto["batch_size"]), t)
-            if not math.isfinite(loss):
-                raise Diverged("non-finite loss")
+        return next_obs, bool(terminated), bool(truncated)
+
+    def ready_to_learn(self) -> bool:
+        """Whether this step updates: once the buffer holds more than one batch."""
+        return len(self.buffer) > self.protocol["batch_size"]
+
+    def end_step(self, next_obs: np.ndarray, terminated: bool, truncated: bool,
+                 evaluate: bool = True) -> None:
+        """After the update: end the episode if it ended, evaluate on schedule (unless the caller
+        evaluates, ``evaluate=False``), report progress."""
+        t, proto = self.t, self.protocol
         if terminated or truncated:
             if not math.isfinite(self.episode_return):
                 raise Diverged("non-finite episode return")
             self.evaluations.ended_episode(self.episode_return, self.episode_length)
             self.episode_return, self.episode_length = 0.0, 0
             self.obs, _ = self.env.reset()
-            agent.start_episode()
+            self.agent.start_episode()
         else:
             self.obs = next_obs
-        if t % proto["eval_every"] == 0:
-            self.evaluations.evaluate(agent, t, self.should_stop)
+        if evaluate and self.evaluation_due():
+            self.evaluations.evaluate(self.agent, t, self.should_stop)
         if self.on_progress:  # reads nothing of the run's state, so results stay as they are
             self.on_progress(t, proto["train_steps"])
+
+    def evaluation_due(self) -> bool:
+        return self.t % self.protocol["eval_every"] == 0
 
     def update(self, batch, t: int) -> float:
         """The agent's update at step t; every diagnostics_every steps it also records what the
@@ -293,6 +312,10 @@ def run_together(configs: Sequence[RunConfig], seed: int, *,
     configuration's own result, in order (the same results as separate runs, see ``Run``)."""
     first, *variants = configs
     state = checkpoint.load() if checkpoint is not None else None
+    if first.protocol.get("group_width"):  # the group engine, as a group of one
+        from aectl.group_runner import run_one_in_group
+        return run_one_in_group(configs, seed, should_stop=should_stop, on_progress=on_progress,
+                                checkpoint=checkpoint, state=state)
     this_run = Run(first, seed, on_progress, variants)
     if state is not None:
         try:

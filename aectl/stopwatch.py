@@ -6,12 +6,16 @@ import time
 
 
 class Stopwatch:
-    def __init__(self) -> None:
+    """Seconds since it started, plus those of earlier segments. ``share``: the number of runs the
+    time is split between (a group of runs trained together charges each its share)."""
+
+    def __init__(self, share: int = 1) -> None:
         self.earlier = 0.0                  # seconds of the segments before the last resume
+        self.share = share
         self.started = time.perf_counter()
 
     def seconds(self) -> float:
-        return self.earlier + time.perf_counter() - self.started
+        return self.earlier + (time.perf_counter() - self.started) / self.share
 
     def resume(self, earlier: float) -> None:
         """Go on from ``earlier`` seconds, counting from now."""

@@ -106,10 +106,11 @@ _VERSIONS: dict | None = None
 
 
 def provenance(worker_id: str, job: queue.ClaimedJob, resumed_at: list[int] | None = None,
-               trained_with: list[int] | None = None) -> dict:
+               trained_with: list[int] | None = None, group_with: list[int] | None = None) -> dict:
     """Where and with what a result was produced: versions, host, process, Slurm ids, the steps
-    the run was resumed from (empty for a run in one piece) and the jobs whose results came from
-    the same training (empty for a run of its own)."""
+    the run was resumed from (empty for a run in one piece), the jobs whose results came from
+    the same training (empty for a run of its own) and the jobs of the other runs of its group
+    (the group engine; empty for a run trained alone)."""
     global _VERSIONS
     if _VERSIONS is None:
         import platform
@@ -117,7 +118,8 @@ def provenance(worker_id: str, job: queue.ClaimedJob, resumed_at: list[int] | No
 
         import aectl
 
-        _VERSIONS = {"aectl": aectl.__version__, "python": platform.python_version()}
+        # The processor too: floating-point kernels, hence a run's last bits, differ between kinds.
+        _VERSIONS = {"aectl": aectl.__version__, "python": platform.python_version(), "cpu": _cpu_model()}
         for package in ("torch", "numpy", "gymnasium", "mujoco"):
             try:
                 _VERSIONS[package] = metadata.version(package)
@@ -126,7 +128,21 @@ def provenance(worker_id: str, job: queue.ClaimedJob, resumed_at: list[int] | No
     slurm = {name.lower(): os.environ[name] for name in SLURM_VARIABLES if os.environ.get(name)}
     return {**_VERSIONS, "hostname": socket.gethostname(), "pid": os.getpid(), "worker": worker_id,
             "attempt": job.attempts, "resumed_at": list(resumed_at or []),
-            "trained_with": list(trained_with or []), **slurm}
+            "trained_with": list(trained_with or []), "group_with": list(group_with or []), **slurm}
+
+
+def _cpu_model() -> str:
+    """The processor's model name (Linux's /proc/cpuinfo), or what Python knows of it elsewhere."""
+    import platform
+
+    try:
+        with open("/proc/cpuinfo") as info:
+            for line in info:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
 
 
 # -- stopping ------------------------------------------------------------------------------------
@@ -276,36 +292,51 @@ def describe(job: queue.ClaimedJob) -> str:
     return f"job {job.id} (config {job.config_id}, seed {job.seed}, attempt {job.attempts})"
 
 
-def run_job(engine, jobs: list[queue.ClaimedJob], worker_id: str, options: WorkerOptions,
+def run_job(engine, members: list[list[queue.ClaimedJob]], worker_id: str, options: WorkerOptions,
             should_stop: Callable[[], bool], log: Callable[[str], None],
             store: CheckpointStore | None = None, db: Outages | None = None) -> list[str]:
     """Run claimed jobs to their outcomes: 'done', 'failed', 'released' or 'lost', one per job.
 
-    ``jobs`` is one job, or one job and its evaluation variants (``claim_variants``): one training
+    ``members`` is one run's jobs, or several runs' trained as one group (``claim_group``). A run's
+    jobs are one job, or one job and its evaluation variants (``claim_variants``): one training
     serves them all (aectl.runner.run_together), and each gets its own result. With a ``store``
-    (and --checkpoint-every not 0) the run resumes from the first job's checkpoint and saves one
+    (and --checkpoint-every not 0) each run resumes from its first job's checkpoint and saves one
     periodically and when stopped. The file is removed once the jobs are done or failed under this
-    claim; released jobs keep it; a lost job's file belongs to the new owner. Database calls go
-    through ``db`` (retried through an outage).
+    claim; released jobs keep it; a lost job's file belongs to the new owner. The first job's lease
+    stands for the group's: when it is lost, the group stops and the others are released. Database
+    calls go through ``db`` (retried through an outage).
     """
+    from aectl.group_runner import GroupRun
     from aectl.runner import RunInterrupted, run_together
 
     db = db or Outages(options.outage_limit_s, _outage_line)
+    jobs = [job for member in members for job in member]
     first = jobs[0]
     heartbeat = Heartbeat(engine, jobs, options.lease_s, db)
     heartbeat.start()
     where = describe(first)
     if len(jobs) > 1:
-        where += f" with {', '.join(f'job {job.id}' for job in jobs[1:])}"
-    checkpoint = None
+        joined = "in a group" if len(members) > 1 else "with"
+        where += f" {joined} {', '.join(f'job {job.id}' for job in jobs[1:])}"
+    checkpoints: list = [None] * len(members)
     if store is not None and options.checkpoint_every_s:
         # may_save: once the lease is lost, another worker may be writing this job's file.
-        checkpoint = WorkerCheckpoint(store.job(first.id, every_s=options.checkpoint_every_s,
-                                                may_save=lambda: not heartbeat.lost.is_set()), log, where)
+        checkpoints = [WorkerCheckpoint(store.job(member[0].id, every_s=options.checkpoint_every_s,
+                                                  may_save=lambda: not heartbeat.lost.is_set()), log, where)
+                       for member in members]
+
+    def stop() -> bool:
+        return should_stop() or heartbeat.lost.is_set()
+
     try:
-        configs = [config_of(job) for job in jobs]
-        results = run_together(configs, first.seed, checkpoint=checkpoint, on_progress=heartbeat.report,
-                               should_stop=lambda: should_stop() or heartbeat.lost.is_set())
+        configs = [[config_of(job) for job in member] for member in members]
+        if len(members) == 1:
+            results = [run_together(configs[0], first.seed, checkpoint=checkpoints[0],
+                                    on_progress=heartbeat.report, should_stop=stop)]
+        else:  # fresh runs only (claim_group), so nothing to resume
+            with GroupRun([(c, member[0].seed) for c, member in zip(configs, members)],
+                          on_progress=heartbeat.report) as group:
+                results = group.train(stop, checkpoints)
     except RunInterrupted as stopped:
         heartbeat.stop()
         if heartbeat.gave_up is not None:
@@ -317,7 +348,8 @@ def run_job(engine, jobs: list[queue.ClaimedJob], worker_id: str, options: Worke
             return ["lost"] + ["released"] * (len(jobs) - 1)
         for job in jobs:
             db.call("release", queue.release, engine, job)
-        saved = checkpoint is not None and stopped.saved and not checkpoint.last_save_failed
+        saved = (checkpoints[0] is not None and stopped.saved
+                 and not any(c.last_save_failed for c in checkpoints))
         log(f"{where}: released ({stopped}{'; checkpoint saved' if saved else ''})")
         return ["released"] * len(jobs)
     except Exception as error:
@@ -334,19 +366,23 @@ def run_job(engine, jobs: list[queue.ClaimedJob], worker_id: str, options: Worke
         return outcomes
     heartbeat.stop()
     outcomes = []
-    for job, config, result in zip(jobs, configs, results):
-        outcomes.append(record(engine, job, config, result, worker_id, log, store,
-                               trained_with=[other.id for other in jobs if other is not job], db=db))
+    for member, member_configs, member_results in zip(members, configs, results):
+        group_with = [other[0].id for other in members if other is not member]
+        for job, config, result in zip(member, member_configs, member_results):
+            outcomes.append(record(engine, job, config, result, worker_id, log, store,
+                                   trained_with=[other.id for other in member if other is not job],
+                                   group_with=group_with, db=db))
     return outcomes
 
 
 def record(engine, job: queue.ClaimedJob, config, result, worker_id: str, log: Callable[[str], None],
-           store: CheckpointStore | None, trained_with: list[int], db: Outages) -> str:
+           store: CheckpointStore | None, trained_with: list[int], db: Outages,
+           group_with: list[int] | None = None) -> str:
     """Write one finished job's result ('done'), or report that its claim was lost ('lost')."""
     where = describe(job)
     resumed_at = getattr(result, "resumed_at", [])
     if not (db.call("finish", queue.finish, engine, job, result,
-                    provenance(worker_id, job, resumed_at, trained_with))
+                    provenance(worker_id, job, resumed_at, trained_with, group_with))
             or db.call("finish", queue.ended_by, engine, job, "done")):
         log(f"{where}: finished but its lease was lost; result discarded")
         return "lost"
@@ -356,7 +392,8 @@ def record(engine, job: queue.ClaimedJob, config, result, worker_id: str, log: C
     state = "diverged" if result.diverged else f"score {result.score:.4g}"
     resumed = f", resumed from step {', '.join(map(str, resumed_at))}" if resumed_at else ""
     shared = f", trained with job {', '.join(map(str, trained_with))}" if trained_with else ""
-    log(f"{where}: done, {label}, {state}, {result.wall_time:.1f} s{resumed}{shared}")
+    grouped = f", in a group with job {', '.join(map(str, group_with))}" if group_with else ""
+    log(f"{where}: done, {label}, {state}, {result.wall_time:.1f} s{resumed}{shared}{grouped}")
     return "done"
 
 
@@ -379,6 +416,58 @@ def claim_with_variants(engine, job: queue.ClaimedJob, options: WorkerOptions,
         else:
             db.call("release", queue.release, engine, variant)
     return jobs
+
+
+def claim_group(engine, first: list[queue.ClaimedJob], options: WorkerOptions, slots: "JobSlots",
+                store: CheckpointStore | None, db: Outages) -> list[list[queue.ClaimedJob]]:
+    """``first`` (a run's jobs) and, when its protocol names a ``group_width``, the runs of the same
+    kind (aectl.group_runner.group_kind) that are pending and start from step 0, up to the width,
+    each with its evaluation variants: one group trains them all. A run with a checkpoint resumes
+    alone (a group of one gives it the numbers it would get in any group)."""
+    from aectl.group_runner import group_kind
+
+    members = [first]
+    try:
+        config = config_of(first[0])
+        width = config.protocol.get("group_width", 0)
+        if not width or (store is not None and store.path(first[0].id).exists()):
+            return members
+        kind = group_kind(config)
+        same_kind = [config_id for config_id, spec in
+                     db.call("claim", queue.pending_configs, engine, options.sweep).items()
+                     if _kind_of(spec, group_kind) == kind]
+    except Exception:  # a config this code cannot read: run_job records the failure
+        return members
+    held = [job.id for job in first]
+    while len(members) < width and slots.take():
+        job = db.call("claim", queue.claim_another, engine, first[0], same_kind, options.lease_s,
+                      options.sweep, held)
+        if job is None:
+            slots.give_back()
+            break
+        held.append(job.id)
+        if store is not None and store.path(job.id).exists():  # resumes alone, later
+            db.call("release", queue.release, engine, job)
+            slots.give_back()
+            continue
+        member = claim_with_variants(engine, job, options, slots, db)
+        held += [variant.id for variant in member[1:]]
+        members.append(member)
+    return members
+
+
+_KINDS: dict[str, str | None] = {}  # spec -> group kind: a sweep's specs are read once per process
+
+
+def _kind_of(spec: str, group_kind) -> str | None:
+    from aectl.config import RunConfig
+
+    if spec not in _KINDS:
+        try:
+            _KINDS[spec] = group_kind(RunConfig(**json.loads(spec)))
+        except Exception:  # a config this code cannot read joins no group
+            _KINDS[spec] = None
+    return _KINDS[spec]
 
 
 def work_loop(options: WorkerOptions, stop: StopRequest, slots: JobSlots, tally: Tally,
@@ -412,8 +501,9 @@ def work_loop(options: WorkerOptions, stop: StopRequest, slots: JobSlots, tally:
                     break
                 _sleep_unless(should_stop, options.poll_s)
                 continue
-            jobs = claim_with_variants(engine, job, options, slots, db)
-            for outcome in run_job(engine, jobs, worker_id, options, should_stop, log, store, db):
+            members = claim_group(engine, claim_with_variants(engine, job, options, slots, db), options,
+                                  slots, store, db)
+            for outcome in run_job(engine, members, worker_id, options, should_stop, log, store, db):
                 tally.add(outcome)
     except SQLAlchemyError as error:  # not an outage (those are retried): say what failed, in one line
         raise DatabaseError(f"worker lost the database: {str(error).splitlines()[0]}") from None

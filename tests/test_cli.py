@@ -88,7 +88,9 @@ def test_worker_runs_every_job_exactly_once(finished_db):
     assert {(r.num_evals, r.steps) for r in results} == {(4, 60)}
     assert evals == {j.id: 4 for j in jobs} and steps == {0, 20, 40, 60}
     provenance = json.loads(results[0].provenance)
-    assert {"aectl", "torch", "numpy", "gymnasium", "mujoco", "python", "hostname", "pid"} <= set(provenance)
+    assert {"aectl", "torch", "numpy", "gymnasium", "mujoco", "python", "cpu", "hostname",
+            "pid"} <= set(provenance)
+    assert provenance["cpu"]
     summary = worker.stdout.strip().splitlines()[-1]
     assert summary.startswith("worker: 4 done, 0 failed, 0 released")
     assert "4 done, 0 failed" in summary.split("queue")[-1]

@@ -1,0 +1,89 @@
+"""Every member of a group evaluated in one batch of episodes, one stacked forward pass per step.
+
+A single run's evaluator steps its ``eval_episodes`` episodes together (aectl/evaluator.py). Here
+the episodes of all members due at a step are stepped together: one set of batched episodes
+(envs/batched_episodes.py) as long as all of theirs, holding each member's own episode generators
+and seeds in its slice, and acting through the stacked agent on [members, episodes, obs] at once.
+Each member's returns, generator states and recorded results are those its own evaluator would
+give with the same actions; the actions are the stacked network's, which is how the group trains
+too. Where this does not apply (episodes that gymnasium steps, a policy that samples), the caller
+evaluates the configuration with its run's own agent and evaluator. Which way a configuration is
+evaluated depends on the configuration alone, so its numbers do not depend on its group.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence, cast
+
+import numpy as np
+import torch
+
+from aectl.evaluations import Evaluated
+from aectl.runner import Run
+from envs.batched_episodes import batched_episodes
+from envs.episodes import SeededEpisodes
+
+
+def evaluated_together(runs: Sequence[Run], stack) -> list[tuple[int, Evaluated]]:
+    """The (run index, configuration) pairs whose evaluation the stack computes: every live
+    configuration evaluated by a deterministic policy in batched episodes. Which way a
+    configuration is evaluated depends on it alone, never on its group or its variants."""
+    return [(k, member) for k, run in enumerate(runs) for member in run.evaluations.live()
+            if stack.evaluates_deterministically(member.params)
+            and isinstance(member.evaluate.episodes, SeededEpisodes)]
+
+
+def evaluate_together(pairs: Sequence[tuple[int, Evaluated]], slots: Sequence[int], stack, width: int,
+                      t: int) -> None:
+    """Evaluate each configuration of ``pairs`` (run index into ``slots``, the runs' places in the
+    stack, and the configuration) at step ``t``, recording each one's result."""
+    members = [member for _, member in pairs]
+    places = [slots[k] for k, _ in pairs]
+    episodes = [cast(SeededEpisodes, member.evaluate.episodes) for member in members]
+    n = len(episodes[0].generators)
+    config = members[0].config
+    together = batched_episodes(config.env_id, config.env_kwargs, n * len(members))
+    assert isinstance(together, SeededEpisodes), "batched episodes keep seeded generators"
+    seeds: list[int | None] = []
+    for k, member in enumerate(members):
+        together.generators[k * n:(k + 1) * n] = episodes[k].generators
+        seeds += member.evaluate.seeds
+        member.evaluate.seeds = [None] * n
+    non_finite = np.zeros(len(members), dtype=bool)
+
+    def act(obs: np.ndarray) -> np.ndarray:
+        # One stacked forward per batch of evaluation episodes: each configuration's rows go to its
+        # run's slot (two configurations of one run take two passes, one slot each).
+        by_member = torch.from_numpy(obs).reshape(len(members), n, -1)
+        actions = np.zeros((len(members), n, stack.action_dim), dtype=np.float32)
+        for rows in _distinct_places(places):
+            padded = by_member.new_zeros((width, *by_member.shape[1:]))
+            padded[[places[k] for k in rows]] = by_member[rows]
+            actions[rows] = stack.evaluation_actions(padded)[[places[k] for k in rows]].numpy()
+        bad = ~np.isfinite(actions).reshape(len(members), -1).all(axis=1)
+        non_finite[:] |= bad
+        actions[bad] = 0.0   # a member whose policy diverged: its episodes go on, its result is void
+        return actions.reshape(len(members) * n, -1)
+
+    returns = together.run(act, seeds).reshape(len(members), n)
+    for k, member in enumerate(members):
+        episodes[k].generators[:] = together.generators[k * n:(k + 1) * n]
+        if non_finite[k] or not np.isfinite(returns[k]).all():
+            member.result.diverged = True
+            continue
+        member.result.eval_steps.append(t)
+        member.result.eval_means.append(float(returns[k].mean()))
+        member.result.eval_stds.append(float(returns[k].std()))
+
+
+def _distinct_places(places: Sequence[int]) -> list[list[int]]:
+    """Indices of ``places`` split into passes in which no slot appears twice."""
+    passes: list[list[int]] = []
+    for k, place in enumerate(places):
+        for rows in passes:
+            if all(places[j] != place for j in rows):
+                rows.append(k)
+                break
+        else:
+            passes.append([k])
+    return passes

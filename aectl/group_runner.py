@@ -1,0 +1,273 @@
+"""Several runs of one kind trained together: one stacked update per step for the whole group.
+
+    build each member's Run as a single run builds it (same seed, same initial weights and streams)
+    stack the members' agents, padded with idle copies to the engine's fixed width
+    evaluate every member at step 0
+    for t = 1 .. train_steps:
+        one stacked forward: every member's exploratory action
+        each member steps its own environment and stores its transition
+        one stacked update, each member from a batch of its own replay buffer
+        each member ends its episode, evaluates on schedule (its own evaluator, its own weights)
+
+Members share nothing but the tensors' batch dimension: every random number a member draws comes
+from its own generators, and its loss is a mean over its own batch. A member's numbers depend on
+its configuration, its seed and the group's width, never on which runs share the group or where it
+sits: the batched products compute each member's slice alike at any position, provided the width
+is the same (tests/test_group_runner.py). The width is therefore fixed (``GROUP_WIDTH``); a smaller
+group is padded with idle members, whose numbers are discarded. The results are not bitwise those
+of aectl/runner.py, whose single-run products round differently; in distribution they are the same
+(docs/performance.md).
+
+A member that diverges ends there, as in a single run, while the others go on; its slot keeps
+being computed and ignored. Checkpoints are per member and in a single run's format, so each
+member resumes into a later group of the same width.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import logging
+import math
+from typing import Any, Callable, Sequence
+
+import numpy as np
+import torch
+
+from aectl.checkpoint import CheckpointMismatch
+from aectl.config import RunConfig
+from aectl.evaluator import EvaluationStopped
+from aectl.group_evaluation import evaluate_together, evaluated_together
+from aectl.run_result import Diverged, RunResult
+from aectl.runner import Checkpoint, Run, RunInterrupted, flushing_denormals
+from aectl.stopwatch import Stopwatch
+from agents.replay import Batch
+from agents.stacked import stackable, stacked_agent
+from agents.stacked.registry import _classes
+
+# The number of members every group computes (padded with idle ones). A constant of the build:
+# batched products round a member's numbers the same at any position only at one width.
+GROUP_WIDTH = 8
+
+log = logging.getLogger(__name__)
+
+Member = tuple[Sequence[RunConfig], int]   # a run's configurations (the first trains) and seed
+
+
+def group_kind(config: RunConfig) -> str:
+    """What members of one group must share: the agent, the environment, the protocol and every
+    parameter that is not per member (learning rates). Runs with equal kinds can share a group."""
+    per_member = set(_classes()[config.agent].per_member) if stackable(config.agent) else set()
+    shared = {k: v for k, v in dataclasses.asdict(config.agent_params()).items() if k not in per_member}
+    return repr((config.agent, config.env, config.env_id, sorted(config.env_kwargs.items()),
+                 sorted(config.protocol.items()), sorted(shared.items())))
+
+
+class GroupRun:
+    """Up to ``width`` runs of one kind between two steps, all at the same step."""
+
+    def __init__(self, members: Sequence[Member], width: int | None = None,
+                 states: Sequence[dict | None] | None = None,
+                 on_progress: Callable[[int, int], None] | None = None):
+        """``width``: the configurations' protocol ``group_width``, else GROUP_WIDTH; ``states``: a
+        checkpoint state per member, or None; ``on_progress(t, T)``: called after each step."""
+        if width is None:
+            width = members[0][0][0].protocol.get("group_width", GROUP_WIDTH) if members else GROUP_WIDTH
+        if not members or len(members) > width:
+            raise ValueError(f"a group holds 1 to {width} runs, got {len(members)}")
+        kinds = {group_kind(configs[0]) for configs, _ in members}
+        if len(kinds) != 1:
+            raise ValueError("a group's runs must be of one kind (agent, environment, protocol and "
+                             "every parameter but the learning rates)")
+        self.width = width
+        self.runs: list[Run] = []
+        # Each member's torch generator: the global one's state after its run was built (or
+        # restored), the stream its single run would go on drawing from.
+        self.generators: list[torch.Generator] = []
+        for k, ((configs, seed), state) in enumerate(zip(members, states or [None] * len(members))):
+            run = Run(configs[0], seed, on_progress if k == 0 else None, variants=configs[1:])
+            run.stopwatch = Stopwatch(share=len(members))  # charged its share of the group's time
+            if state is not None:
+                run.load_state_dict(state)
+            self.runs.append(run)
+            self.generators.append(generator_at(torch.get_rng_state()))
+        if len({run.t for run in self.runs}) != 1:
+            raise ValueError("a group's runs must be at the same step (resume them together)")
+        self.protocol = self.runs[0].protocol
+        agents = [run.agent for run in self.runs]
+        idle = [copy.deepcopy(agents[-1]) for _ in range(width - len(agents))]
+        idle_generators = [generator_at(self.generators[-1].get_state()) for _ in idle]
+        self.stack = stacked_agent(agents + idle, self.generators + idle_generators)
+        self.live = [not run.finished for run in self.runs]
+
+    @property
+    def t(self) -> int:
+        return self.runs[0].t
+
+    @property
+    def results(self) -> list[list[RunResult]]:
+        """Each member's results (one per configuration it evaluates), in the members' order."""
+        return [run.results for run in self.runs]
+
+    # -- the protocol ----------------------------------------------------------------------------
+    def step(self) -> None:
+        """Training step t + 1 of every live member."""
+        live = [i for i, alive in enumerate(self.live) if alive]
+        obs = self._padded([self.runs[i].obs for i in live], live)
+        actions = self.stack.act(np.stack(obs).astype(np.float32))
+        transitions: dict[int, tuple[np.ndarray, bool, bool]] = {}
+        for i in live:
+            transitions[i] = self._guarded(i, lambda run: run.take(actions[i]))
+        learners = [i for i in live if self.live[i] and self.runs[i].ready_to_learn()]
+        if learners:
+            self._update(learners)
+        for i in live:
+            if self.live[i]:
+                next_obs, terminated, truncated = transitions[i]
+                self._guarded(i, lambda run: run.end_step(next_obs, terminated, truncated, evaluate=False))
+        due = [i for i in live if self.live[i] and self.runs[i].evaluation_due()]
+        if due:
+            self._evaluate(due)
+        for i in live:
+            if self.live[i] and self.runs[i].finished:
+                self.live[i] = False
+
+    def _evaluate(self, due: list[int]) -> None:
+        """The members ``due`` evaluate: in one batch of episodes through the stack, the
+        configurations it can evaluate so; the others with their run's own agent and evaluator."""
+        runs = [self.runs[i] for i in due]
+        together = evaluated_together(runs, self.stack)
+        if together:
+            evaluate_together(together, due, self.stack, self.width, self.t)
+        for k, i in enumerate(due):
+            alone = [m for m in runs[k].evaluations.live() if all(m is not n for _, n in together)]
+            if alone:
+                self.stack.write_policy(i)
+                self._guarded(i, lambda run: run.evaluations.evaluate(run.agent, run.t, run.should_stop,
+                                                                      members=alone))
+
+    def _update(self, learners: list[int]) -> None:
+        size = self.protocol["batch_size"]
+        batches = self._padded([self.runs[i].buffer.sample(size) for i in learners], learners)
+        stacked_batch = Batch(*(torch.stack(field) for field in zip(*batches)))
+        every = self.protocol.get("diagnostics_every", 0)
+        t = self.t
+        record = bool(every) and t % every == 0
+        with flushing_denormals():
+            losses, noted = self.stack.update(stacked_batch, record=record)
+        for i in learners:
+            if not math.isfinite(float(losses[i])):
+                self._diverge(i)
+            elif record:
+                self.runs[i].evaluations.noted(t, {name: float(value[i]) for name, value in noted.items()})
+
+    def _padded(self, items: list, members: list[int]) -> list:
+        """``items`` of ``members`` placed at their slots of the full width; every other slot gets the
+        first item (its computation is discarded)."""
+        slots = [items[0]] * self.width
+        for item, i in zip(items, members):
+            slots[i] = item
+        return slots
+
+    def _guarded(self, i: int, phase: Callable[[Run], Any]) -> Any:
+        """Run one phase of member i's step; a divergence ends that member, not the group."""
+        try:
+            return phase(self.runs[i])
+        except Diverged:
+            self._diverge(i)
+        except (RuntimeError, ValueError):
+            if self.runs[i].agent.parameters_finite():
+                raise
+            self._diverge(i)
+        return None
+
+    def _diverge(self, i: int) -> None:
+        self.runs[i].evaluations.diverge()
+        self.live[i] = False
+
+    def train(self, should_stop: Callable[[], bool] | None = None,
+              checkpoints: Sequence[Checkpoint | None] | None = None) -> list[list[RunResult]]:
+        """Run every member to its end; ``should_stop`` and ``checkpoints`` (one per member) as
+        ``Run.train`` uses them, the periodic save due when the first member's checkpoint says so."""
+        for run in self.runs:
+            run.should_stop = should_stop
+        try:
+            for run in self.runs:
+                if not run.started:
+                    run.begin()
+            while any(self.live):
+                if should_stop and should_stop():
+                    self.save(checkpoints)
+                    raise RunInterrupted(f"stopped at step {self.t}")
+                self.step()
+                due = checkpoints and checkpoints[0] is not None and checkpoints[0].due()
+                if due and any(self.live):
+                    self.save(checkpoints)
+        except EvaluationStopped:
+            raise RunInterrupted(f"stopped during the evaluation at step {self.t}", saved=False) from None
+        for run in self.runs:
+            run.evaluations.charge(run.wall_time())
+        return self.results
+
+    # -- checkpoints -----------------------------------------------------------------------------
+    def state_dicts(self) -> list[dict]:
+        """Each member's state, in a single run's checkpoint format."""
+        states = []
+        outside = torch.get_rng_state()
+        for i, run in enumerate(self.runs):
+            self.stack.write_back(i)
+            torch.set_rng_state(self.generators[i].get_state())  # the state a single run saves
+            states.append(run.state_dict())
+        torch.set_rng_state(outside)
+        return states
+
+    def save(self, checkpoints: Sequence[Checkpoint | None] | None) -> None:
+        if not checkpoints:
+            return
+        for checkpoint, state in zip(checkpoints, self.state_dicts()):
+            if checkpoint is not None:
+                checkpoint.save(state)
+
+    def close(self) -> None:
+        for run in self.runs:
+            run.close()
+
+    def __enter__(self) -> "GroupRun":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def generator_at(state: torch.Tensor) -> torch.Generator:
+    generator = torch.Generator()
+    generator.set_state(state)
+    return generator
+
+
+def run_group(members: Sequence[Member], width: int | None = None, *,
+              should_stop: Callable[[], bool] | None = None) -> list[list[RunResult]]:
+    """Train and evaluate ``members`` (each: its configurations and seed) as one group; each
+    member's results, in order. Every member must be of one kind (``group_kind``)."""
+    with GroupRun(members, width) as group:
+        return group.train(should_stop)
+
+
+def run_one_in_group(configs: Sequence[RunConfig], seed: int, *,
+                     should_stop: Callable[[], bool] | None = None,
+                     on_progress: Callable[[int, int], None] | None = None,
+                     checkpoint: Checkpoint | None = None, state: dict | None = None) -> list[RunResult]:
+    """``aectl.runner.run_together`` for configurations whose protocol names a ``group_width``: the
+    run trains alone in a group of that width (idle members beside it), so it gives the numbers it
+    gives inside any group. A checkpoint that cannot be restored is ignored, as a single run
+    ignores it."""
+    try:
+        group = GroupRun([(configs, seed)], states=[state], on_progress=on_progress)
+    except Exception as error:
+        if state is None:
+            raise
+        reason = error if isinstance(error, CheckpointMismatch) else f"{type(error).__name__}: {error}"
+        log.warning("ignoring checkpoint: %s; starting from step 0", reason)
+        group = GroupRun([(configs, seed)], on_progress=on_progress)
+    with group:
+        return group.train(should_stop, [checkpoint])[0]

@@ -1,0 +1,94 @@
+"""Adam over stacked parameters, with each member's own learning rate.
+
+The arithmetic is ``torch.optim.Adam``'s (no weight decay, no AMSGrad), at step k:
+
+    m <- beta1 m + (1 - beta1) g             v <- beta2 v + (1 - beta2) g^2
+    p <- p - lr / (1 - beta1^k) * m / (sqrt(v) / sqrt(1 - beta2^k) + eps)
+
+The members of a group are at the same step (aectl/group_runner.py), so they share k. One call of
+the fused Adam kernel, with a learning rate of 1 and zeroed tensors in place of the parameters,
+leaves in those tensors each element's step direction, -m_hat / (sqrt(v_hat) + eps), and updates
+m and v; each member's slice is then scaled by its own learning rate and added to its weights: two
+passes over the weights besides the kernel's one, where the same arithmetic written out takes
+eight. Its state reads from and writes back into each member's ``torch.optim.Adam`` in that
+optimiser's own format, so a member's checkpoint is a single run's.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import torch
+
+from agents.stacked.parameters import member_view, stacked
+from agents.torch_internals import fused_adam_
+
+
+class StackedAdam:
+    def __init__(self, params: Sequence[torch.Tensor], optimizers: Sequence[torch.optim.Optimizer]):
+        """``params``: the stacked parameters, in the order of each member's optimiser's parameter
+        list; ``optimizers``: the members' own Adams, whose settings and state the stack takes."""
+        group = optimizers[0].param_groups[0]
+        self.params = list(params)
+        self.beta1, self.beta2 = group["betas"]
+        self.eps = group["eps"]
+        self.lr = torch.tensor([o.param_groups[0]["lr"] for o in optimizers]).reshape(len(optimizers), 1, 1)
+        self.step_count = torch.zeros((), dtype=torch.float32)
+        self.exp_avgs = [torch.zeros_like(p) for p in self.params]
+        self.exp_avg_sqs = [torch.zeros_like(p) for p in self.params]
+        self.directions = [torch.zeros_like(p) for p in self.params]
+        steps = {self._load_member(member, optimizer) for member, optimizer in enumerate(optimizers)}
+        if len(steps) != 1:
+            raise ValueError(f"a group's optimisers must be at the same step, got {sorted(steps)}")
+        self.step_count.fill_(steps.pop())
+
+    def zero_grad(self) -> None:
+        for p in self.params:
+            p.grad = None
+
+    @torch.no_grad()
+    def step(self) -> None:
+        self.step_count += 1
+        for direction in self.directions:
+            direction.zero_()
+        fused_adam_(self.directions, [p.grad for p in self.params], self.exp_avgs, self.exp_avg_sqs, [],
+                    [self.step_count] * len(self.params), amsgrad=False, lr=1.0, beta1=self.beta1,
+                    beta2=self.beta2, weight_decay=0.0, eps=self.eps, maximize=False,
+                    grad_scale=None, found_inf=None)
+        for p, direction in zip(self.params, self.directions):
+            p.addcmul_(direction, self.lr)
+
+    # -- members' own optimisers -------------------------------------------------------------------
+    def _member_params(self, optimizer: torch.optim.Optimizer) -> list[torch.Tensor]:
+        params = optimizer.param_groups[0]["params"]
+        if len(params) != len(self.params):
+            raise ValueError("a member's optimiser trains other parameters than the stack's")
+        return params
+
+    @torch.no_grad()
+    def _load_member(self, member: int, optimizer: torch.optim.Optimizer) -> float:
+        """Take member ``member``'s moments from its optimiser (zeros before its first step, when
+        Adam holds no state yet); returns its step count."""
+        params = self._member_params(optimizer)
+        states = [optimizer.state.get(p) for p in params]
+        present = [state for state in states if state]
+        if len(present) < len(states):
+            return 0.0
+        for m, v, state in zip(self.exp_avgs, self.exp_avg_sqs, present):
+            m[member] = stacked([state["exp_avg"]])[0]
+            v[member] = stacked([state["exp_avg_sq"]])[0]
+        return float(present[0]["step"])
+
+    @torch.no_grad()
+    def write_member(self, member: int, optimizer: torch.optim.Optimizer) -> None:
+        """Put member ``member``'s state into its optimiser, as ``torch.optim.Adam`` keeps it."""
+        params = self._member_params(optimizer)
+        if float(self.step_count) == 0:
+            for p in params:
+                optimizer.state.pop(p, None)
+            return
+        for p, m, v in zip(params, self.exp_avgs, self.exp_avg_sqs):
+            optimizer.state[p] = {
+                "step": self.step_count.clone(),
+                "exp_avg": member_view(m, member, p).clone(memory_format=torch.contiguous_format),
+                "exp_avg_sq": member_view(v, member, p).clone(memory_format=torch.contiguous_format)}

@@ -1,0 +1,137 @@
+"""Soft Actor-Critic for a group of runs (agents/soft_actor_critic.py is the single run's).
+
+    for every step, for every member at once:
+        act: a = squash(m(s) + sigma(s) eps), eps ~ N(0, I) from the member's own generator
+        sample a~ = squash(m(s) + sigma(s) eps) with fresh noise, differentiable in the policy
+        Policy: minimise the mean of log pi(a~|s) - Q(s, a~)
+        Q:      y_Q = c r + gamma V_target(s');   minimise the mean of 1/2 (Q(s, a) - y_Q)^2
+        V:      y_V = Q(s, a~) - log pi(a~|s);     minimise the mean of 1/2 (V(s) - y_V)^2
+        soft-update V_target
+
+Each member's noise is drawn from its own torch generator, in the shapes and order its single run
+draws them, so a member takes its single run's noise.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import numpy as np
+import torch
+from torch.nn import functional as F
+
+from agents.box import squash_to_box
+from agents.replay import Batch
+from agents.soft_actor_critic import SoftActorCritic, squashed_log_prob
+from agents.stacked.adam import StackedAdam
+from agents.stacked.parameters import StackedParameters, linear
+from agents.torch_internals import foreach_lerp_
+
+
+class StackedSoftActorCritic:
+    per_member = ("actor_lr", "critic_lr")
+    diagnostic_names = SoftActorCritic.diagnostic_names
+
+    def __init__(self, members: Sequence[SoftActorCritic], generators: Sequence[torch.Generator]):
+        self.members, self.generators = list(members), list(generators)
+        first = self.members[0]
+        self.params = first.params
+        self.action_dim = first.action_dim
+        self.center, self.half_range = first.policy.center, first.policy.half_range
+        self.policy = StackedParameters([m.policy for m in self.members])
+        self.q = StackedParameters([m.q for m in self.members])
+        self.v = StackedParameters([m.v for m in self.members])
+        self.v_target = StackedParameters([m.v_target for m in self.members], requires_grad=False)
+        self.policy_optimizer = StackedAdam(self.policy.all(), [m.policy_optimizer for m in self.members])
+        # The value optimiser's parameters: Q's then V's, each in its module's order, as the agent's.
+        self.value_optimizer = StackedAdam([*self.q.all(), *self.v.all()],
+                                           [m.value_optimizer for m in self.members])
+
+    @staticmethod
+    def evaluates_deterministically(params) -> bool:
+        """Evaluated by the squashed mean, which the stack computes (a sampled evaluation action
+        is its run's evaluator's to draw)."""
+        return params.eval_action == "mean"
+
+    # -- the networks, every member at once: inputs [S, B, ...] ------------------------------------
+    def mean_and_log_std(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        p = self.policy
+        hidden = F.relu(linear(F.relu(linear(obs, p, "state.fc")), p, "hidden"))
+        return linear(hidden, p, "mean"), self.params.log_std_scale * torch.tanh(linear(hidden, p, "log_std"))
+
+    def noise(self, rows: int) -> torch.Tensor:
+        """Standard normal noise [S, rows, D], each member's from its own generator."""
+        return torch.stack([torch.randn(rows, self.action_dim, generator=g) for g in self.generators])
+
+    def rsample(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        mean, log_std = self.mean_and_log_std(obs)
+        u = mean + log_std.exp() * self.noise(obs.shape[1])
+        return squash_to_box(u, self.center, self.half_range), squashed_log_prob(u, mean, log_std,
+                                                                                 self.half_range)
+
+    def q_value(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        features = F.relu(linear(obs, self.q, "state.fc"))
+        hidden = F.relu(linear(torch.cat([features, actions], dim=-1), self.q, "head.fuse"))
+        return linear(hidden, self.q, "head.out").squeeze(-1)
+
+    @staticmethod
+    def value(p: StackedParameters, obs: torch.Tensor) -> torch.Tensor:
+        hidden = F.relu(linear(F.relu(linear(obs, p, "0")), p, "2"))
+        return linear(hidden, p, "4").squeeze(-1)
+
+    # -- acting ------------------------------------------------------------------------------------
+    @torch.no_grad()
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        """One sampled action per member, from observations [S, obs_dim]."""
+        mean, log_std = self.mean_and_log_std(torch.from_numpy(obs).unsqueeze(1))
+        u = mean + log_std.exp() * self.noise(1)
+        return squash_to_box(u, self.center, self.half_range)[:, 0].numpy()
+
+    @torch.no_grad()
+    def evaluation_actions(self, obs: torch.Tensor) -> torch.Tensor:
+        """The squashed mean of every member (only for ``eval_action = "mean"``)."""
+        return squash_to_box(self.mean_and_log_std(obs)[0], self.center, self.half_range)
+
+    # -- learning ----------------------------------------------------------------------------------
+    def update(self, batch: Batch, record: bool = False) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        p = self.params
+        action, log_prob = self.rsample(batch.obs)
+        q_of_policy = self.q_value(batch.obs, action)
+
+        policy_losses = (log_prob - q_of_policy).mean(dim=1)
+        self.policy_optimizer.zero_grad()
+        policy_losses.sum().backward(inputs=self.policy.all())
+        self.policy_optimizer.step()
+
+        # Both value targets come from the same sample, taken before the policy step.
+        with torch.no_grad():
+            next_v = self.value(self.v_target, batch.next_obs)
+            q_target = p.reward_scale * batch.rewards + p.gamma * batch.not_done * next_v
+            v_target = q_of_policy - log_prob
+        q = self.q_value(batch.obs, batch.actions)
+        q_losses = 0.5 * (q - q_target).pow(2).mean(dim=1)
+        v_losses = 0.5 * (self.value(self.v, batch.obs) - v_target).pow(2).mean(dim=1)
+        self.value_optimizer.zero_grad()
+        (q_losses + v_losses).sum().backward()
+        self.value_optimizer.step()
+
+        foreach_lerp_(self.v_target.all(), self.v.all(), p.tau)
+        noted = {}
+        if record:
+            noted = {"q_loss": q_losses.detach(), "v_loss": v_losses.detach(),
+                     "actor_loss": policy_losses.detach(), "q_mean": q.detach().mean(dim=1),
+                     "entropy": -log_prob.detach().mean(dim=1)}
+        return (policy_losses + q_losses + v_losses).detach(), noted
+
+    # -- members -----------------------------------------------------------------------------------
+    def write_policy(self, member: int) -> None:
+        self.policy.write_member(member, self.members[member].policy)
+
+    def write_back(self, member: int) -> None:
+        agent = self.members[member]
+        self.policy.write_member(member, agent.policy)
+        self.q.write_member(member, agent.q)
+        self.v.write_member(member, agent.v)
+        self.v_target.write_member(member, agent.v_target)
+        self.policy_optimizer.write_member(member, agent.policy_optimizer)
+        self.value_optimizer.write_member(member, agent.value_optimizer)

@@ -1,0 +1,287 @@
+"""The group engine (aectl/group_runner.py, agents/stacked/): runs of one kind trained as one
+stacked model give each run numbers of its own, whoever its neighbours are."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from aectl.config import RunConfig
+from aectl.group_runner import GroupRun, group_kind, run_group
+from aectl.runner import Run, RunInterrupted
+from agents.stacked.adam import StackedAdam
+from agents.stacked.parameters import StackedParameters
+
+SHORT = {"train_steps": 60, "eval_every": 10}
+
+
+def ddpg(actor_lr=1e-4, steps=SHORT, **params):
+    return RunConfig.build("ddpg", "Bimodal", params={"actor_lr": actor_lr, **params}, protocol=steps)
+
+
+def curves(results):
+    """Each member's first result as comparable data: evaluations, episodes, divergence."""
+    return [(r[0].eval_steps, r[0].eval_means, r[0].episode_returns, r[0].diverged) for r in results]
+
+
+class MemoryCheckpoint:
+    """A checkpoint kept in memory, never due on its own."""
+
+    def __init__(self):
+        self.state = None
+
+    def load(self):
+        return self.state
+
+    def save(self, state):
+        self.state = state
+
+    def due(self):
+        return False
+
+
+def sac(actor_lr=1e-3, **params):
+    return RunConfig.build("sac", "Bimodal", params={"actor_lr": actor_lr, **params}, protocol=SHORT)
+
+
+@pytest.mark.parametrize("build", [ddpg, sac], ids=["ddpg", "sac"])
+def test_a_run_gives_the_same_numbers_at_any_position_and_beside_any_runs(build):
+    a, b, c = build(1e-3), build(1e-2), build(1e-4)
+    first = run_group([([a], 0), ([b], 1), ([c], 2)])
+    second = run_group([([c], 5), ([a], 0)])
+    alone = run_group([([a], 0)])
+    assert curves(first)[0] == curves(second)[1] == curves(alone)[0]
+    assert curves(first)[0] != curves(first)[2]   # and the members are different runs
+
+
+def test_members_differ_by_seed_and_learning_rate_only_where_given():
+    same_seed = run_group([([ddpg(1e-3)], 4), ([ddpg(1e-3)], 4)])
+    assert curves(same_seed)[0] == curves(same_seed)[1]
+    other_seed = run_group([([ddpg(1e-3)], 4), ([ddpg(1e-3)], 5)])
+    assert curves(other_seed)[0] != curves(other_seed)[1]
+
+
+def test_a_diverging_member_ends_as_diverged_and_changes_nothing_for_the_others():
+    members = [([ddpg(1e-3)], 0), ([ddpg(1e-3)], 1), ([ddpg(1e-4)], 2)]
+    with GroupRun(members) as group:
+        with torch.no_grad():
+            group.stack.net["actor_out.bias"][1] = math.nan   # member 1's policy outputs NaN
+        results = group.train()
+    assert results[1][0].diverged and results[1][0].eval_steps == [0]
+    undisturbed = run_group([members[0], members[2]])
+    assert curves(results)[0] == curves(undisturbed)[0]
+    assert curves(results)[2] == curves(undisturbed)[1]
+    assert not results[0][0].diverged and results[0][0].eval_steps[-1] == 60
+
+
+@pytest.mark.parametrize("build", [ddpg, sac], ids=["ddpg", "sac"])
+def test_a_member_stopped_in_one_group_resumes_bitwise_in_another(build):
+    x, y, z = ([build(1e-3)], 0), ([build(1e-2)], 1), ([build(1e-4)], 2)
+    uninterrupted = run_group([x, y])[0]
+    saved = [MemoryCheckpoint(), MemoryCheckpoint()]
+    calls = iter(range(10_000))
+    with GroupRun([y, x]) as first:
+        with pytest.raises(RunInterrupted):
+            first.train(should_stop=lambda: next(calls) >= 35, checkpoints=saved)
+    assert saved[1].state["t"] == 35
+    # z starting fresh beside x resuming is refused: a group's members are at the same step ...
+    with pytest.raises(ValueError, match="same step"):
+        GroupRun([x, z], states=[saved[1].state, None])
+    # ... and x resumes beside y's checkpoint, at another position, to the uninterrupted numbers.
+    with GroupRun([y, x], states=[saved[0].state, saved[1].state]) as later:
+        resumed = later.train()
+    assert curves([resumed[1]]) == curves([uninterrupted])
+    assert resumed[1][0].resumed_at == [35]
+
+
+def test_a_members_checkpoint_is_a_single_runs_and_round_trips_exactly():
+    members = [([ddpg(1e-3)], 0), ([ddpg(1e-4)], 3)]
+    with GroupRun(members) as group:
+        stop = iter(range(10_000))
+        saved = [MemoryCheckpoint(), MemoryCheckpoint()]
+        with pytest.raises(RunInterrupted):
+            group.train(should_stop=lambda: next(stop) >= 40, checkpoints=saved)
+        stack = group.stack
+        # The state loads into a single run of the member's configuration ...
+        with Run(members[1][0][0], 3) as single:
+            single.load_state_dict(saved[1].state)
+            assert single.t == 40
+            optimizer_state = single.agent.critic_optimizer.state_dict()["state"]
+            assert float(optimizer_state[0]["step"]) == 40 - 32   # one Adam step per update
+        # ... and stacking the written-back agents again gives the stack's tensors bit for bit.
+        again = StackedParameters([run.agent.net for run in group.runs])
+        for name in again.names:
+            assert torch.equal(again[name], stack.net[name][:2])
+
+
+def test_stacked_adam_takes_each_members_own_adam_step():
+    torch.manual_seed(0)
+    singles = [torch.nn.Linear(5, 3) for _ in range(3)]
+    lrs = [1e-3, 1e-2, 3e-4]
+    optimizers = [torch.optim.Adam(m.parameters(), lr=lr) for m, lr in zip(singles, lrs)]
+    stack = StackedParameters(singles)
+    stacked_adam = StackedAdam(stack.all(), optimizers)
+    x = torch.randn(3, 7, 5)
+    for _ in range(5):
+        losses = [(m(x[i]) ** 2).mean() for i, m in enumerate(singles)]
+        for optimizer, loss in zip(optimizers, losses):
+            optimizer.zero_grad()
+            loss.backward()
+            optimizer.step()
+        stacked_adam.zero_grad()
+        out = torch.baddbmm(stack["bias"], x, stack["weight"])
+        (out ** 2).mean(dim=(1, 2)).sum().backward()
+        stacked_adam.step()
+    for i, module in enumerate(singles):
+        assert torch.allclose(stack["weight"][i].t(), module.weight, rtol=0, atol=1e-6)
+        assert torch.allclose(stack["bias"][i, 0], module.bias, rtol=0, atol=1e-6)
+    assert not torch.allclose(stack["weight"][0], stack["weight"][1])
+
+
+def test_only_runs_of_one_kind_share_a_group():
+    assert group_kind(ddpg(1e-3)) == group_kind(ddpg(1e-2))         # learning rates are per member
+    assert group_kind(ddpg(1e-3)) != group_kind(ddpg(1e-3, tau=0.1))
+    with pytest.raises(ValueError, match="one kind"):
+        GroupRun([([ddpg()], 0), ([ddpg(steps={"train_steps": 80})], 1)])
+    with pytest.raises(ValueError, match="does not stack"):
+        GroupRun([([RunConfig.build("naf", "Bimodal", protocol=SHORT)], 0)])
+    with pytest.raises(ValueError, match="does not stack"):
+        GroupRun([([RunConfig.build("ae", "Bimodal", protocol=SHORT)], 0)])
+
+
+def test_a_group_of_ddpg_runs_learns_the_bimodal_bandit():
+    """Table A.1's DDPG setting (actor 5e-3, critic 1e-1), 8 seeds, 300 steps: a run that learns
+    ends at one of the two peaks (evaluation >= 0.9); single runs of 300 steps do in 6-8 of 8."""
+    config = ddpg(5e-3, critic_lr=1e-1, steps={"train_steps": 300})
+    results = run_group([([config], seed) for seed in range(8)])
+    finals = np.array([r[0].final for r in results])
+    assert (finals >= 0.9).sum() >= 6, finals
+
+
+def test_a_protocols_group_width_runs_a_single_job_as_a_group_of_that_width():
+    from aectl.runner import run
+    grouped = ddpg(1e-3, steps={**SHORT, "group_width": 8})
+    assert grouped.config_id != ddpg(1e-3).config_id          # the engine is part of the config
+    assert ddpg(1e-3, steps={**SHORT, "group_width": 0}).config_id == ddpg(1e-3).config_id
+    alone = run(grouped, 0)
+    inside = run_group([([grouped], 0), ([ddpg(1e-2, steps={**SHORT, "group_width": 8})], 1)])[0][0]
+    assert (alone.eval_means, alone.episode_returns) == (inside.eval_means, inside.episode_returns)
+    assert (alone.eval_means, alone.episode_returns) != (run(ddpg(1e-3), 0).eval_means,
+                                                         run(ddpg(1e-3), 0).episode_returns)
+
+
+def test_group_width_is_refused_for_an_agent_the_group_engine_does_not_train():
+    from aectl.config import ConfigError
+    with pytest.raises(ConfigError, match="group_width: the group engine does not train 'naf'"):
+        RunConfig.build("naf", "Bimodal", protocol={"group_width": 8})
+
+
+GROUPED_SWEEP = """
+name = "grouped"
+runs = 3
+[[experiments]]
+agent = "ddpg"
+env = "Bimodal"
+[experiments.params]
+actor_lr = [1e-3, 1e-2]
+[experiments.protocol]
+train_steps = 60
+eval_every = 10
+group_width = 8
+
+[[experiments]]
+agent = "sac"
+env = "Bimodal"
+runs = 2
+[experiments.params]
+eval_action = ["sample", "mean"]
+[experiments.protocol]
+train_steps = 60
+eval_every = 10
+group_width = 8
+"""
+
+
+def grouped_sweep(tmp_path, url):
+    from aectl import sweeps
+    from aectl.db import make_engine
+
+    path = tmp_path / "grouped.toml"
+    path.write_text(GROUPED_SWEEP)
+    sweeps.create_sweep(make_engine(url), sweeps.plan_sweep(sweeps.load_sweep(str(path))))
+
+
+def work(url, stop=None):
+    from aectl import worker
+
+    tally, lines = worker.Tally(), []
+    worker.work_loop(worker.WorkerOptions(url=url, lease_s=60.0), stop or worker.StopRequest(),
+                     worker.JobSlots(None), tally, lines.append)
+    return tally.as_dict(), lines
+
+
+def recorded_runs(url):
+    """(config, seed) -> the recorded curve and episode returns of every finished job."""
+    import json
+
+    from sqlalchemy import create_engine, select
+
+    from aectl.db import Config, Evaluation, Job, Result, unpack
+
+    engine = create_engine(url)
+    with engine.connect() as conn:
+        specs = dict(conn.execute(select(Config.id, Config.spec)).all())
+        returns = {(c, s): unpack(r, "f8").tolist() for c, s, r in conn.execute(
+            select(Job.config_id, Job.seed, Result.episode_returns).join(Result, Result.job_id == Job.id))}
+        curves: dict = {}
+        for c, s, mean in conn.execute(select(Job.config_id, Job.seed, Evaluation.mean)
+                                       .join(Evaluation, Evaluation.job_id == Job.id)
+                                       .order_by(Job.config_id, Job.seed, Evaluation.idx)):
+            curves.setdefault((c, s), []).append(mean)
+    engine.dispose()
+    return {key: (RunConfig(**json.loads(specs[key[0]])), curves[key], returns[key]) for key in returns}
+
+
+def test_the_worker_trains_runs_of_one_kind_in_groups_with_the_numbers_of_each_run_alone(tmp_path, url):
+    from aectl.runner import run
+
+    grouped_sweep(tmp_path, url)
+    outcomes, lines = work(url)
+    assert outcomes["done"] == 10
+    groups = [line for line in lines if "in a group" in line]
+    assert groups, lines                            # DDPG's six runs and SAC's two pairs, in groups
+    runs = recorded_runs(url)
+    assert len(runs) == 10
+    for (_, seed), (config, curve, returns) in runs.items():
+        alone = run(config, seed)                  # a group of one, idle members beside it
+        assert (curve, returns) == (alone.eval_means, alone.episode_returns), (config.agent, seed)
+
+
+def test_a_group_stopped_by_a_signal_is_released_whole_and_each_run_resumes_bitwise(tmp_path):
+    from aectl import worker
+    from aectl.checkpoint import CheckpointStore
+    from aectl.runner import run
+
+    url = f"sqlite:///{tmp_path / 'stopped.db'}"
+    grouped_sweep(tmp_path, url)
+
+    class StopAfter(worker.StopRequest):
+        def __init__(self, polls):
+            super().__init__()
+            self.polls = polls
+
+        def __call__(self):
+            self.polls -= 1
+            return self.polls < 0 or super().__call__()
+
+    outcomes, lines = work(url, StopAfter(40))
+    assert outcomes["released"] >= 2 and outcomes["done"] == 0, lines
+    store = CheckpointStore.for_database(url)
+    assert any(store.path(job_id).exists() for job_id in range(1, 11))
+    outcomes, lines = work(url)
+    assert outcomes["done"] == 10
+    assert any("resumed from step" in line for line in lines), lines
+    for (_, seed), (config, curve, returns) in recorded_runs(url).items():
+        alone = run(config, seed)
+        assert (curve, returns) == (alone.eval_means, alone.episode_returns), (config.agent, seed)
