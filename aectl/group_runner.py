@@ -27,29 +27,27 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-import logging
+import functools
+import json
 import math
 from typing import Any, Callable, Sequence
 
 import numpy as np
 import torch
 
-from aectl.checkpoint import CheckpointMismatch
 from aectl.config import RunConfig
 from aectl.evaluator import EvaluationStopped
 from aectl.group_evaluation import evaluate_together, evaluated_together
 from aectl.run_result import Diverged, RunResult
-from aectl.runner import Checkpoint, Run, RunInterrupted, flushing_denormals
+from aectl.runner import Checkpoint, Run, RunInterrupted, flushing_denormals, restored_or_fresh
 from aectl.stopwatch import Stopwatch
 from agents.replay import Batch
-from agents.stacked import stackable, stacked_agent
-from agents.stacked.registry import _classes
+from agents.stacked import stacked_agent
+from agents.stacked.registry import per_member_params
 
 # The number of members every group computes (padded with idle ones). A constant of the build:
 # batched products round a member's numbers the same at any position only at one width.
 GROUP_WIDTH = 8
-
-log = logging.getLogger(__name__)
 
 Member = tuple[Sequence[RunConfig], int]   # a run's configurations (the first trains) and seed
 
@@ -57,10 +55,20 @@ Member = tuple[Sequence[RunConfig], int]   # a run's configurations (the first t
 def group_kind(config: RunConfig) -> str:
     """What members of one group must share: the agent, the environment, the protocol and every
     parameter that is not per member (learning rates). Runs with equal kinds can share a group."""
-    per_member = set(_classes()[config.agent].per_member) if stackable(config.agent) else set()
+    per_member = per_member_params(config.agent)
     shared = {k: v for k, v in dataclasses.asdict(config.agent_params()).items() if k not in per_member}
     return repr((config.agent, config.env, config.env_id, sorted(config.env_kwargs.items()),
                  sorted(config.protocol.items()), sorted(shared.items())))
+
+
+@functools.lru_cache(maxsize=4096)
+def kind_of_spec(spec: str) -> str | None:
+    """``group_kind`` of a stored configuration (its JSON), or None for one this code cannot read.
+    Cached: a worker looks up the same sweep's configurations at every group it claims."""
+    try:
+        return group_kind(RunConfig(**json.loads(spec)))
+    except Exception:
+        return None
 
 
 class GroupRun:
@@ -71,9 +79,10 @@ class GroupRun:
                  on_progress: Callable[[int, int], None] | None = None):
         """``width``: the configurations' protocol ``group_width``, else GROUP_WIDTH; ``states``: a
         checkpoint state per member, or None; ``on_progress(t, T)``: called after each step."""
-        if width is None:
-            width = members[0][0][0].protocol.get("group_width", GROUP_WIDTH) if members else GROUP_WIDTH
-        if not members or len(members) > width:
+        if not members:
+            raise ValueError("a group holds at least one run")
+        width = width or members[0][0][0].protocol.get("group_width", GROUP_WIDTH)
+        if len(members) > width:
             raise ValueError(f"a group holds 1 to {width} runs, got {len(members)}")
         kinds = {group_kind(configs[0]) for configs, _ in members}
         if len(kinds) != 1:
@@ -84,15 +93,19 @@ class GroupRun:
         # Each member's torch generator: the global one's state after its run was built (or
         # restored), the stream its single run would go on drawing from.
         self.generators: list[torch.Generator] = []
-        for k, ((configs, seed), state) in enumerate(zip(members, states or [None] * len(members))):
-            run = Run(configs[0], seed, on_progress if k == 0 else None, variants=configs[1:])
-            run.stopwatch = Stopwatch(share=len(members))  # charged its share of the group's time
-            if state is not None:
-                run.load_state_dict(state)
-            self.runs.append(run)
-            self.generators.append(generator_at(torch.get_rng_state()))
-        if len({run.t for run in self.runs}) != 1:
-            raise ValueError("a group's runs must be at the same step (resume them together)")
+        try:
+            for k, ((configs, seed), state) in enumerate(zip(members, states or [None] * len(members))):
+                run = Run(configs[0], seed, on_progress if k == 0 else None, variants=configs[1:])
+                self.runs.append(run)
+                run.stopwatch = Stopwatch(share=len(members))  # charged its share of the group's time
+                if state is not None:
+                    run.load_state_dict(state)
+                self.generators.append(generator_at(torch.get_rng_state()))
+            if len({run.t for run in self.runs}) != 1:
+                raise ValueError("a group's runs must be at the same step (resume them together)")
+        except Exception:
+            self.close()  # a run may be half-restored; none is handed out
+            raise
         self.protocol = self.runs[0].protocol
         agents = [run.agent for run in self.runs]
         idle = [copy.deepcopy(agents[-1]) for _ in range(width - len(agents))]
@@ -150,9 +163,8 @@ class GroupRun:
         size = self.protocol["batch_size"]
         batches = self._padded([self.runs[i].buffer.sample(size) for i in learners], learners)
         stacked_batch = Batch(*(torch.stack(field) for field in zip(*batches)))
-        every = self.protocol.get("diagnostics_every", 0)
         t = self.t
-        record = bool(every) and t % every == 0
+        record = self.runs[0].diagnostics_due(t)
         with flushing_denormals():
             losses, noted = self.stack.update(stacked_batch, record=record)
         for i in learners:
@@ -176,6 +188,7 @@ class GroupRun:
         except Diverged:
             self._diverge(i)
         except (RuntimeError, ValueError):
+            self.stack.write_back(i)  # the member's current weights, which its agent then checks
             if self.runs[i].agent.parameters_finite():
                 raise
             self._diverge(i)
@@ -261,13 +274,8 @@ def run_one_in_group(configs: Sequence[RunConfig], seed: int, *,
     run trains alone in a group of that width (idle members beside it), so it gives the numbers it
     gives inside any group. A checkpoint that cannot be restored is ignored, as a single run
     ignores it."""
-    try:
-        group = GroupRun([(configs, seed)], states=[state], on_progress=on_progress)
-    except Exception as error:
-        if state is None:
-            raise
-        reason = error if isinstance(error, CheckpointMismatch) else f"{type(error).__name__}: {error}"
-        log.warning("ignoring checkpoint: %s; starting from step 0", reason)
-        group = GroupRun([(configs, seed)], on_progress=on_progress)
-    with group:
+    def restored(state: dict | None) -> GroupRun:
+        return GroupRun([(configs, seed)], states=[state], on_progress=on_progress)
+
+    with restored_or_fresh(restored, state) as group:
         return group.train(should_stop, [checkpoint])[0]

@@ -37,7 +37,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import math
-from typing import Callable, Protocol, Sequence
+from typing import Callable, Protocol, Sequence, TypeVar
 
 import numpy as np
 import torch
@@ -226,11 +226,15 @@ class Run:
     def evaluation_due(self) -> bool:
         return self.t % self.protocol["eval_every"] == 0
 
+    def diagnostics_due(self, t: int) -> bool:
+        """Whether the update of step t is recorded (protocol ``diagnostics_every``)."""
+        every = self.protocol.get("diagnostics_every", 0)
+        return bool(every) and t % every == 0
+
     def update(self, batch, t: int) -> float:
         """The agent's update at step t; every diagnostics_every steps it also records what the
         agent notes about it, for every configuration still running (they share the training)."""
-        every = self.protocol.get("diagnostics_every", 0)
-        if not every or t % every:
+        if not self.diagnostics_due(t):
             with flushing_denormals():
                 return self.agent.update(batch)
         with flushing_denormals(), self.agent.recording_diagnostics() as noted:
@@ -316,15 +320,34 @@ def run_together(configs: Sequence[RunConfig], seed: int, *,
         from aectl.group_runner import run_one_in_group
         return run_one_in_group(configs, seed, should_stop=should_stop, on_progress=on_progress,
                                 checkpoint=checkpoint, state=state)
-    this_run = Run(first, seed, on_progress, variants)
-    if state is not None:
-        try:
-            this_run.load_state_dict(state)
-        except Exception as error:
-            reason = error if isinstance(error, CheckpointMismatch) else f"{type(error).__name__}: {error}"
-            log.warning("ignoring checkpoint: %s; starting from step 0", reason)
-            this_run.close()  # it may be half-restored: build it afresh
-            this_run = Run(first, seed, on_progress, variants)
-    with this_run:
+
+    def restored(state: dict | None) -> Run:
+        this_run = Run(first, seed, on_progress, variants)
+        if state is not None:
+            try:
+                this_run.load_state_dict(state)
+            except Exception:
+                this_run.close()  # it may be half-restored
+                raise
+        return this_run
+
+    with restored_or_fresh(restored, state) as this_run:
         this_run.train(should_stop, checkpoint)
         return this_run.results
+
+
+R = TypeVar("R")
+
+
+def restored_or_fresh(build: Callable[[dict | None], R], state: dict | None) -> R:
+    """``build(state)``: a run restored from a checkpoint's state; when that fails (another run's
+    checkpoint, or one that cannot be restored), logged and ``build(None)``, a fresh run.
+    ``build`` closes what it built before it raises."""
+    if state is None:
+        return build(None)
+    try:
+        return build(state)
+    except Exception as error:
+        reason = error if isinstance(error, CheckpointMismatch) else f"{type(error).__name__}: {error}"
+        log.warning("ignoring checkpoint: %s; starting from step 0", reason)
+        return build(None)

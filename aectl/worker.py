@@ -424,7 +424,7 @@ def claim_group(engine, first: list[queue.ClaimedJob], options: WorkerOptions, s
     kind (aectl.group_runner.group_kind) that are pending and start from step 0, up to the width,
     each with its evaluation variants: one group trains them all. A run with a checkpoint resumes
     alone (a group of one gives it the numbers it would get in any group)."""
-    from aectl.group_runner import group_kind
+    from aectl.group_runner import group_kind, kind_of_spec
 
     members = [first]
     try:
@@ -435,7 +435,7 @@ def claim_group(engine, first: list[queue.ClaimedJob], options: WorkerOptions, s
         kind = group_kind(config)
         same_kind = [config_id for config_id, spec in
                      db.call("claim", queue.pending_configs, engine, options.sweep).items()
-                     if _kind_of(spec, group_kind) == kind]
+                     if kind_of_spec(spec) == kind]
     except Exception:  # a config this code cannot read: run_job records the failure
         return members
     held = [job.id for job in first]
@@ -454,20 +454,6 @@ def claim_group(engine, first: list[queue.ClaimedJob], options: WorkerOptions, s
         held += [variant.id for variant in member[1:]]
         members.append(member)
     return members
-
-
-_KINDS: dict[str, str | None] = {}  # spec -> group kind: a sweep's specs are read once per process
-
-
-def _kind_of(spec: str, group_kind) -> str | None:
-    from aectl.config import RunConfig
-
-    if spec not in _KINDS:
-        try:
-            _KINDS[spec] = group_kind(RunConfig(**json.loads(spec)))
-        except Exception:  # a config this code cannot read joins no group
-            _KINDS[spec] = None
-    return _KINDS[spec]
 
 
 def work_loop(options: WorkerOptions, stop: StopRequest, slots: JobSlots, tally: Tally,

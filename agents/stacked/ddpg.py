@@ -19,14 +19,17 @@ from agents.box import squash_to_box
 from agents.ddpg import DDPG
 from agents.replay import Batch
 from agents.stacked.adam import StackedAdam
+from agents.stacked.base import StackedAgent
 from agents.stacked.parameters import StackedParameters, linear, named_in_order
 from agents.torch_internals import foreach_lerp_
 
 
-class StackedDDPG:
+class StackedDDPG(StackedAgent):
     # Parameters members of a group may differ in; every other one is the group's.
     per_member = ("actor_lr", "critic_lr")
     diagnostic_names = DDPG.diagnostic_names
+    policy_stacks = ("net",)
+    trained_stacks = ("net", "target", "actor_optimizer", "critic_optimizer")
 
     def __init__(self, members: Sequence[DDPG], generators: Sequence[torch.Generator] = ()):
         self.members = list(members)  # DDPG draws from numpy only: no torch generator is used
@@ -105,16 +108,3 @@ class StackedDDPG:
         losses.sum().backward(inputs=self.actor_params)
         self.actor_optimizer.step()
         return losses.detach()
-
-    # -- members -----------------------------------------------------------------------------------
-    def write_policy(self, member: int) -> None:
-        """Member ``member``'s current weights into its agent's network (enough to evaluate it)."""
-        self.net.write_member(member, self.members[member].net)
-
-    def write_back(self, member: int) -> None:
-        """Member ``member``'s whole training state into its agent (networks and optimisers)."""
-        agent = self.members[member]
-        self.net.write_member(member, agent.net)
-        self.target.write_member(member, agent.target)
-        self.actor_optimizer.write_member(member, agent.actor_optimizer)
-        self.critic_optimizer.write_member(member, agent.critic_optimizer)

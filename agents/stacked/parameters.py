@@ -39,7 +39,6 @@ class StackedParameters:
             if list(other) != names or any(other[n].shape != named[0][n].shape for n in names):
                 raise ValueError("a group's networks must have the same parameters and shapes")
         self.names = names
-        self.size = len(modules)
         self.tensors = {name: stacked([member[name] for member in named]).requires_grad_(requires_grad)
                         for name in names}
 
@@ -58,11 +57,6 @@ class StackedParameters:
         """Copy member ``member``'s slice into ``module``'s own parameters."""
         for name, parameter in module.named_parameters():
             parameter.copy_(member_view(self.tensors[name], member, parameter))
-
-    @torch.no_grad()
-    def copy_member(self, source: int, destination: int) -> None:
-        for tensor in self.tensors.values():
-            tensor[destination] = tensor[source]
 
 
 def linear(x: torch.Tensor, parameters: StackedParameters, layer: str) -> torch.Tensor:

@@ -24,6 +24,12 @@ def stackable_agents() -> list[str]:
     return list(_classes())
 
 
+def per_member_params(agent_key: str) -> tuple[str, ...]:
+    """The parameters the members of one group may differ in (none for an agent not stacked)."""
+    stacked_class = _classes().get(agent_key)
+    return stacked_class.per_member if stacked_class is not None else ()
+
+
 def stacked_agent(members: Sequence[Agent], generators: Sequence[torch.Generator]):
     """The stacked form of ``members``, agents of one key whose networks have the same shapes;
     ``generators``: each member's torch generator, for the agents that draw from torch."""

@@ -24,13 +24,16 @@ from agents.box import squash_to_box
 from agents.replay import Batch
 from agents.soft_actor_critic import SoftActorCritic, squashed_log_prob
 from agents.stacked.adam import StackedAdam
+from agents.stacked.base import StackedAgent
 from agents.stacked.parameters import StackedParameters, linear
 from agents.torch_internals import foreach_lerp_
 
 
-class StackedSoftActorCritic:
+class StackedSoftActorCritic(StackedAgent):
     per_member = ("actor_lr", "critic_lr")
     diagnostic_names = SoftActorCritic.diagnostic_names
+    policy_stacks = ("policy",)
+    trained_stacks = ("policy", "q", "v", "v_target", "policy_optimizer", "value_optimizer")
 
     def __init__(self, members: Sequence[SoftActorCritic], generators: Sequence[torch.Generator]):
         self.members, self.generators = list(members), list(generators)
@@ -122,16 +125,3 @@ class StackedSoftActorCritic:
                      "actor_loss": policy_losses.detach(), "q_mean": q.detach().mean(dim=1),
                      "entropy": -log_prob.detach().mean(dim=1)}
         return (policy_losses + q_losses + v_losses).detach(), noted
-
-    # -- members -----------------------------------------------------------------------------------
-    def write_policy(self, member: int) -> None:
-        self.policy.write_member(member, self.members[member].policy)
-
-    def write_back(self, member: int) -> None:
-        agent = self.members[member]
-        self.policy.write_member(member, agent.policy)
-        self.q.write_member(member, agent.q)
-        self.v.write_member(member, agent.v)
-        self.v_target.write_member(member, agent.v_target)
-        self.policy_optimizer.write_member(member, agent.policy_optimizer)
-        self.value_optimizer.write_member(member, agent.value_optimizer)
