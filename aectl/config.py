@@ -19,7 +19,7 @@ from typing import Any
 from agents.base import IncompatibleEnvironment
 from agents.params import ParamError, evaluation_choices, parse_params
 from agents.registry import UnknownAgent, get_agent
-from agents.stacked import stackable, stackable_agents
+from agents.stacked import unstackable
 from envs.checks import probe
 from envs.factory import UnknownEnvironment, resolve
 
@@ -117,9 +117,8 @@ class RunConfig:
         obs_space, action_space = _spaces(env, gym_id, json.dumps(env_kwargs, sort_keys=True))
         agent_cls.check_environment(obs_space, action_space, parsed)
         checked_protocol = protocol_for(env, protocol)
-        if checked_protocol.get("group_width") and not stackable(agent):
-            raise ConfigError(f"protocol group_width: the group engine does not train {agent!r} yet "
-                              f"(it trains {', '.join(stackable_agents())})")
+        if checked_protocol.get("group_width") and (reason := unstackable(agent, parsed)) is not None:
+            raise ConfigError(f"protocol group_width: {reason}")
         return cls(agent, env, gym_id, env_kwargs, dataclasses.asdict(parsed), checked_protocol)
 
     @classmethod

@@ -7,7 +7,9 @@
 A run's cost is modelled as ``train_steps x step + evaluations x evaluation``: ``step`` is one
 training step with its update (the agent acting, the environment stepping, one minibatch update),
 ``evaluation`` one evaluation of ``eval_episodes`` greedy episodes, both timed on this machine in a
-short run of the configuration itself, with one torch thread as a worker uses. Evaluations that
+short run of the configuration itself, with one torch thread as a worker uses (a configuration of
+the group engine, protocol ``group_width``, in a full group of that width, each member charged its
+share of the group's time, as a worker's full groups charge it). Evaluations that
 step gymnasium environments one by one (MuJoCo) are modelled from a few greedy actions and
 environment steps as episodes that all run to the time limit, because timing a whole one (10,000
 greedy actions) would take seconds per kind of run. Configurations that differ only in numbers
@@ -82,7 +84,8 @@ def cost_kind(config: RunConfig | dict) -> str:
     fields = config if isinstance(config, dict) else dataclasses.asdict(config)
     params = {name: value for name, value in fields["params"].items()
               if name not in COST_FREE_PARAMS and not name.endswith(COST_FREE_SUFFIXES)}
-    protocol = {name: fields["protocol"][name] for name in ("batch_size", "eval_episodes")}
+    protocol = {name: fields["protocol"][name] for name in ("batch_size", "eval_episodes", "group_width")
+                if name in fields["protocol"]}
     return json.dumps([fields["agent"], fields["env_id"], fields["env_kwargs"], params, protocol],
                       sort_keys=True, separators=(",", ":"))
 
@@ -104,6 +107,11 @@ def measure(config: RunConfig) -> RunCost:
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     load = load_per_core()  # before the probe adds its own
+    if probe.protocol.get("group_width"):
+        try:
+            return RunCost(*_group_seconds(probe, probe.protocol["group_width"]), load)
+        finally:
+            torch.set_num_threads(threads)
     run = Run(probe, seed=0)
     try:
         run.begin(evaluate=False)
@@ -126,6 +134,30 @@ def measure(config: RunConfig) -> RunCost:
         run.close()
         torch.set_num_threads(threads)
     return RunCost(step_s, evaluation_s, load)
+
+
+def _group_seconds(probe: RunConfig, width: int) -> tuple[float, float]:
+    """One member's share of a training step and of an evaluation of a full group of ``probe``
+    (seeds 0 .. width - 1); members that diverge end, as in a worker's group."""
+    from aectl.evaluator import GymEpisodes
+    from aectl.group_runner import GroupRun
+
+    with GroupRun([([probe], seed) for seed in range(width)]) as group:
+        for run in group.runs:
+            run.begin(evaluate=False)
+        for _ in range(probe.protocol["batch_size"] + WARM_UP_UPDATES):
+            group.step()
+        steps, started = 0, time.perf_counter()
+        while any(group.live) and steps < TIMED_STEPS[1] and (
+                steps < TIMED_STEPS[0] or time.perf_counter() - started < TIMED_SECONDS * width):
+            group.step()
+            steps += 1
+        step_s = (time.perf_counter() - started) / max(steps, 1) / width
+        if isinstance(group.runs[0].evaluate.episodes, GymEpisodes):
+            return step_s, _evaluation_seconds(group.runs[0])   # evaluated member by member
+        started = time.perf_counter()
+        group.evaluate_live()
+        return step_s, (time.perf_counter() - started) / width
 
 
 def _evaluation_seconds(run) -> float:

@@ -145,6 +145,10 @@ class GroupRun:
             if self.live[i] and self.runs[i].finished:
                 self.live[i] = False
 
+    def evaluate_live(self) -> None:
+        """Every live member evaluates now, off its schedule (aectl/costs.py times this)."""
+        self._evaluate([i for i, alive in enumerate(self.live) if alive])
+
     def _evaluate(self, due: list[int]) -> None:
         """The members ``due`` evaluate: in one batch of episodes through the stack, the
         configurations it can evaluate so; the others with their run's own agent and evaluator."""

@@ -34,6 +34,7 @@ from aectl.config import DEFAULT_RUNS, USER_ERRORS, ConfigError, RunConfig, prot
 from aectl.db import Config, Job, Result, Sweep, SweepMember, db_now, init_schema
 from agents.params import ParamError, param_fields, parse_params
 from agents.registry import get_agent
+from agents.stacked import unstackable
 from envs.factory import UnknownEnvironment, resolve
 
 PRESETS_DIR = Path(__file__).parent / "presets"
@@ -340,7 +341,7 @@ def count_jobs(spec: SweepSpec, *, runs: int | None = None, grid_stride: int | N
 
 def plan_sweep(spec: SweepSpec, *, runs: int | None = None, train_steps: int | None = None,
                grid_stride: int | None = None, name: str | None = None,
-               diagnostics_every: int | None = None,
+               diagnostics_every: int | None = None, group_width: int | None = None,
                job_limit: int | None = DEFAULT_JOB_LIMIT,
                progress: Callable[[int, int], None] | None = None) -> SweepPlan:
     """Build and validate every RunConfig of the sweep; nothing is written anywhere.
@@ -349,7 +350,9 @@ def plan_sweep(spec: SweepSpec, *, runs: int | None = None, train_steps: int | N
     training length (which makes new configurations: the protocol is part of a config's identity);
     ``grid_stride`` keeps every k-th value of each swept list (see ``coarsen``);
     ``diagnostics_every`` has every run record its training diagnostics every that many steps
-    (new configurations too: they record what the others do not, and train bit for bit the same).
+    (new configurations too: they record what the others do not, and train bit for bit the same);
+    ``group_width`` has every configuration the group engine can train use it, in groups of that
+    width (new configurations: a run's numbers depend on the engine), and leaves the others alone.
     A sweep of more than ``job_limit`` jobs (None: no limit) is refused before it is expanded: a
     grid of 10^9 settings would otherwise fill the memory long before it reached a database.
     ``progress(done, total)`` is called after each configuration is built (a large sweep takes a while).
@@ -358,6 +361,7 @@ def plan_sweep(spec: SweepSpec, *, runs: int | None = None, train_steps: int | N
     train_steps = _positive_int(train_steps, "--train-steps")
     grid_stride = _positive_int(grid_stride, "--grid-stride")
     diagnostics_every = _positive_int(diagnostics_every, "--diagnostics-every")
+    group_width = _positive_int(group_width, "--group-width")
     if name is not None and not NAME_PATTERN.match(name):
         raise SweepError(f"--name: must be letters, digits and . _ + -, got {name!r}")
     if job_limit is not None:
@@ -383,6 +387,10 @@ def plan_sweep(spec: SweepSpec, *, runs: int | None = None, train_steps: int | N
                 try:
                     config = RunConfig.build(experiment.agent, experiment.env, params, env_kwargs,
                                              protocol, experiment.env_id)
+                    if group_width is not None and unstackable(config.agent, config.agent_params()) is None:
+                        config = RunConfig.build(experiment.agent, experiment.env, params, env_kwargs,
+                                                 {**protocol, "group_width": group_width},
+                                                 experiment.env_id)
                 except USER_ERRORS as error:
                     part = ".env_kwargs" if isinstance(error, UnknownEnvironment) and env_kwargs else ""
                     raise SweepError(f"{experiment.where}{part}: {error} (at "
@@ -398,6 +406,7 @@ def plan_sweep(spec: SweepSpec, *, runs: int | None = None, train_steps: int | N
     # A stride of 1 is the grid as defined: it is not a scale, and must not make a second sweep.
     scale = {key: value for key, value in (("runs", runs), ("train_steps", train_steps),
                                            ("diagnostics_every", diagnostics_every),
+                                           ("group_width", group_width),
                                            ("grid_stride", grid_stride if grid_stride != 1 else None))
              if value}
     return SweepPlan(name or spec.name, spec, scale, tuple(members.values()))

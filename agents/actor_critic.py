@@ -53,8 +53,9 @@ class ActorCriticParams(AgentParams):
 
 
 def sample_advantages(q_values: torch.Tensor) -> torch.Tensor:
-    """Q of each of N sampled actions minus their mean, [B, N] -> [B, N] (sums to 0 per state)."""
-    return q_values - q_values.mean(dim=1, keepdim=True)
+    """Q of each of N sampled actions minus their mean, [..., B, N] -> [..., B, N] (sums to 0 per
+    state; the leading dimensions: a group's members, agents/stacked/)."""
+    return q_values - q_values.mean(dim=-1, keepdim=True)
 
 
 @register

@@ -28,9 +28,10 @@ def elite_count(rho: float, n: int) -> int:
 
 
 def top_by_value(values: torch.Tensor, samples: torch.Tensor, h: int) -> torch.Tensor:
-    """The h samples of highest value for each state: values [B, N], samples [B, N, D] -> [B, h, D]."""
-    index = values.topk(h, dim=1).indices
-    return samples.gather(1, index.unsqueeze(-1).expand(-1, -1, samples.shape[-1]))
+    """The h samples of highest value for each state: values [..., B, N], samples [..., B, N, D] ->
+    [..., B, h, D] (the leading dimensions: a group's members, agents/stacked/)."""
+    index = values.topk(h, dim=-1).indices
+    return samples.gather(-2, index.unsqueeze(-1).expand(*index.shape, samples.shape[-1]))
 
 
 def fit_diagonal_mixture(points: torch.Tensor, num_components: int, low: torch.Tensor,

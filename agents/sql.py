@@ -67,25 +67,35 @@ class SoftQParams(AgentParams):
                              f"updated and one fixed particle, got {updated} of {self.svgd_particles}")
 
 
-def soft_value(q_of, batch_size: int, low: torch.Tensor, high: torch.Tensor, particles: int) -> torch.Tensor:
+def soft_value(q_of, uniform: torch.Tensor, low: torch.Tensor, high: torch.Tensor) -> torch.Tensor:
     """log of the integral of exp(Q(s, a)) over the action box, by uniform importance sampling.
 
-    ``q_of`` maps actions [B, N, D] to values [B, N]. With a_i ~ Uniform(box) of volume |A|,
-    mean_i exp(Q(s, a_i)) |A| is unbiased for the integral; its log is the soft value.
+    ``uniform``: draws in [0, 1) [B, N, D], N per state; ``q_of`` maps actions [B, N, D] to values
+    [B, N]. With a_i ~ Uniform(box) of volume |A|, mean_i exp(Q(s, a_i)) |A| is unbiased for the
+    integral; its log is the soft value. (Leading dimensions before B: a group's members.)
     """
-    actions = uniform_in_box(torch.rand(batch_size, particles, low.numel()), low, high)
+    actions = uniform_in_box(uniform, low, high)
     log_volume = torch.log(high - low).sum()
-    return torch.logsumexp(q_of(actions), dim=1) - math.log(particles) + log_volume
+    return torch.logsumexp(q_of(actions), dim=-1) - math.log(uniform.shape[-2]) + log_volume
 
 
 def rbf_kernel(xs: torch.Tensor, ys: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """k(x_j, y_i) [B, Kx, Ky] and its gradient in x_j [B, Kx, Ky, D], median-heuristic bandwidth."""
-    diff = xs.unsqueeze(2) - ys.unsqueeze(1)                                    # [B, Kx, Ky, D]
+    """k(x_j, y_i) [B, Kx, Ky] and its gradient in x_j [B, Kx, Ky, D], median-heuristic bandwidth
+    (leading dimensions before B: a group's members)."""
+    diff = xs.unsqueeze(-2) - ys.unsqueeze(-3)                                  # [B, Kx, Ky, D]
     dist_sq = (diff ** 2).sum(-1)
-    median = dist_sq.flatten(1).median(dim=1).values                             # [B]
-    bandwidth = (median / math.log(xs.shape[1])).clamp(min=MIN_BANDWIDTH).view(-1, 1, 1)
+    median = dist_sq.flatten(-2).median(dim=-1).values                           # [B]
+    bandwidth = (median / math.log(xs.shape[-2])).clamp(min=MIN_BANDWIDTH)[..., None, None]
     kernel = torch.exp(-dist_sq / bandwidth)
     return kernel, -2.0 * diff / bandwidth.unsqueeze(-1) * kernel.unsqueeze(-1)
+
+
+def stein_direction(grad_log_p: torch.Tensor, fixed: torch.Tensor, updated: torch.Tensor) -> torch.Tensor:
+    """Stein variational direction phi at the updated particles [B, Ky, D], from the fixed ones
+    [B, Kx, D] and the gradient of log p there (leading dimensions before B: a group's members)."""
+    kernel, kernel_grad = rbf_kernel(fixed, updated.detach())
+    attraction = kernel.unsqueeze(-1) * grad_log_p.unsqueeze(-2)             # [B, Kx, Ky, D]
+    return (attraction + kernel_grad).mean(dim=-3)
 
 
 @register
@@ -151,14 +161,14 @@ class SoftQLearning(Agent):
     def update_q(self, batch: Batch) -> float:
         p = self.params
         with torch.no_grad():
+            # Drawn whether or not the soft value is needed, so that the random stream goes on alike.
+            uniform = torch.rand(batch.obs.shape[0], p.value_particles, self.action_dim)
             if batch.not_done.any():
                 next_v = soft_value(lambda a: self.q_value(self.q_target, batch.next_obs, a),
-                                    batch.obs.shape[0], self.low, self.high, p.value_particles)
+                                    uniform, self.low, self.high)
             else:
                 # No transition bootstraps (every Bimodal step ends its episode): the soft value
-                # would be multiplied by 0. Draw its uniform actions all the same, so that the
-                # random stream goes on exactly as if it had been computed.
-                torch.rand(batch.obs.shape[0], p.value_particles, self.action_dim)
+                # would be multiplied by 0.
                 next_v = torch.zeros_like(batch.rewards)
             target = p.reward_scale * batch.rewards + p.gamma * batch.not_done * next_v
         q = self.q_value(self.q_net, batch.obs, batch.actions)
@@ -199,7 +209,4 @@ class SoftQLearning(Agent):
 
     def svgd_direction(self, obs: torch.Tensor, fixed: torch.Tensor, updated: torch.Tensor) -> torch.Tensor:
         """Stein variational direction phi at the updated particles [B, Ky, D], from the fixed ones."""
-        grad_log_p = self.log_density_gradient(obs, fixed)                        # [B, Kx, D]
-        kernel, kernel_grad = rbf_kernel(fixed, updated.detach())
-        attraction = kernel.unsqueeze(-1) * grad_log_p.unsqueeze(2)             # [B, Kx, Ky, D]
-        return (attraction + kernel_grad).mean(dim=1)
+        return stein_direction(self.log_density_gradient(obs, fixed), fixed, updated)

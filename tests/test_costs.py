@@ -28,6 +28,16 @@ def test_configs_that_differ_only_in_learning_rates_are_one_kind_of_run():
     assert costs.cost_kind(base) != costs.cost_kind(RunConfig.build("ddpg", "Bimodal"))
 
 
+def test_a_grouped_configuration_is_its_own_kind_and_is_timed_in_a_full_group():
+    alone = RunConfig.build("ddpg", "Bimodal", protocol={"train_steps": 100})
+    grouped = RunConfig.build("ddpg", "Bimodal", protocol={"train_steps": 100, "group_width": 4})
+    assert costs.cost_kind(alone) != costs.cost_kind(grouped)
+    assert costs.cost_kind(grouped) == costs.cost_kind(
+        RunConfig.build("ddpg", "Bimodal", {"actor_lr": 1e-2}, protocol={"group_width": 4}))
+    cost = costs.measure(grouped)   # one member's share: sane numbers, never a timing assertion
+    assert 0 < cost.step_s < 10 and 0 < cost.evaluation_s < 10
+
+
 def test_a_run_costs_its_steps_and_its_evaluations():
     cost = RunCost(step_s=2e-3, evaluation_s=1e-2)
     # 750 steps, an evaluation every 5 and one at step 0: 151 evaluations.

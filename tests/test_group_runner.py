@@ -11,7 +11,7 @@ from aectl.config import RunConfig
 from aectl.group_runner import GroupRun, group_kind, run_group
 from aectl.runner import Run, RunInterrupted
 from agents.stacked.adam import StackedAdam
-from agents.stacked.parameters import StackedParameters
+from agents.stacked.parameters import StackedParameters, linear
 
 SHORT = {"train_steps": 60, "eval_every": 10}
 
@@ -45,7 +45,43 @@ def sac(actor_lr=1e-3, **params):
     return RunConfig.build("sac", "Bimodal", params={"actor_lr": actor_lr, **params}, protocol=SHORT)
 
 
-@pytest.mark.parametrize("build", [ddpg, sac], ids=["ddpg", "sac"])
+def ae(actor_lr=1e-3, **params):
+    return RunConfig.build("ae", "Bimodal", params={"actor_lr": actor_lr, **params}, protocol=SHORT)
+
+
+def ae_separate_ou(actor_lr=1e-3):
+    """Actor-Expert's other network and exploration, with a uniform share of CCEM's samples and
+    gradient ascent in the target: every branch of the stacked agent but Actor-Expert+'s."""
+    return ae(actor_lr, architecture="separate", exploration="ou", uniform_fraction=0.2,
+              ascent_for_target=True)
+
+
+def ae_plus(actor_lr=1e-3, **params):
+    return RunConfig.build("ae_plus", "Bimodal", params={"actor_lr": actor_lr, **params}, protocol=SHORT)
+
+
+def ac(actor_lr=1e-3, **params):
+    return RunConfig.build("ac", "Bimodal", params={"actor_lr": actor_lr, **params}, protocol=SHORT)
+
+
+def ac_mean(actor_lr=1e-3):
+    return ac(actor_lr, eval_action="mean")
+
+
+def sql(actor_lr=1e-3, **params):
+    return RunConfig.build("sql", "Bimodal", params={"actor_lr": actor_lr, **params}, protocol=SHORT)
+
+
+def sql_pendulum(actor_lr=1e-3):
+    """Soft Q-learning where transitions bootstrap: the soft value of the next state is computed."""
+    return RunConfig.build("sql", "Pendulum", params={"actor_lr": actor_lr},
+                           protocol={"train_steps": 60, "eval_every": 30})
+
+
+STACKED = [ddpg, sac, ae, ae_separate_ou, ae_plus, ac_mean, sql, sql_pendulum]
+
+
+@pytest.mark.parametrize("build", STACKED, ids=lambda build: build.__name__)
 def test_a_run_gives_the_same_numbers_at_any_position_and_beside_any_runs(build):
     a, b, c = build(1e-3), build(1e-2), build(1e-4)
     first = run_group([([a], 0), ([b], 1), ([c], 2)])
@@ -75,7 +111,7 @@ def test_a_diverging_member_ends_as_diverged_and_changes_nothing_for_the_others(
     assert not results[0][0].diverged and results[0][0].eval_steps[-1] == 60
 
 
-@pytest.mark.parametrize("build", [ddpg, sac], ids=["ddpg", "sac"])
+@pytest.mark.parametrize("build", [ddpg, sac, ae_plus, ac, sql], ids=lambda build: build.__name__)
 def test_a_member_stopped_in_one_group_resumes_bitwise_in_another(build):
     x, y, z = ([build(1e-3)], 0), ([build(1e-2)], 1), ([build(1e-4)], 2)
     uninterrupted = run_group([x, y])[0]
@@ -146,8 +182,8 @@ def test_only_runs_of_one_kind_share_a_group():
         GroupRun([([ddpg()], 0), ([ddpg(steps={"train_steps": 80})], 1)])
     with pytest.raises(ValueError, match="does not stack"):
         GroupRun([([RunConfig.build("naf", "Bimodal", protocol=SHORT)], 0)])
-    with pytest.raises(ValueError, match="does not stack"):
-        GroupRun([([RunConfig.build("ae", "Bimodal", protocol=SHORT)], 0)])
+    with pytest.raises(ValueError, match="does not stack ae with the PICNN Expert"):
+        GroupRun([([ae(expert="picnn")], 0)])
 
 
 def test_a_group_of_ddpg_runs_learns_the_bimodal_bandit():
@@ -175,6 +211,52 @@ def test_group_width_is_refused_for_an_agent_the_group_engine_does_not_train():
     from aectl.config import ConfigError
     with pytest.raises(ConfigError, match="group_width: the group engine does not train 'naf'"):
         RunConfig.build("naf", "Bimodal", protocol={"group_width": 8})
+    with pytest.raises(ConfigError, match="does not train 'ae' with the PICNN Expert"):
+        RunConfig.build("ae", "Bimodal", params={"expert": "picnn"}, protocol={"group_width": 8})
+
+
+@pytest.mark.parametrize("outputs", [1, 2, 3, 4, 5, 6, 7, 9, 13, 26, 33, 200])
+@pytest.mark.parametrize("rows", [1, 2, 10])
+def test_a_stacked_layer_computes_a_members_outputs_alike_at_every_position(outputs, rows):
+    """The batched product rounds one member's slice differently by position for some output
+    widths at small batches (5 to 7 outputs of one row: a mixture head acting); stacked layers
+    are padded to widths where it does not."""
+    torch.manual_seed(outputs)
+    mine, x = torch.nn.Sequential(torch.nn.Linear(200, outputs)), torch.randn(rows, 200)
+    seen = []
+    for position in range(8):
+        others = [torch.nn.Sequential(torch.nn.Linear(200, outputs)) for _ in range(7)]
+        inputs = torch.randn(8, rows, 200)
+        inputs[position] = x
+        stack = StackedParameters([*others[:position], mine, *others[position:]])
+        seen.append(linear(inputs, stack, "0")[position])
+    assert seen[0].shape == (rows, outputs)
+    assert all(torch.equal(seen[0], y) for y in seen[1:])
+
+
+def test_group_width_on_a_sweep_groups_the_runs_the_engine_stacks_and_leaves_the_others_alone():
+    from aectl import sweeps
+
+    spec = sweeps.load_sweep("bimodal-chapter")
+    plan = sweeps.plan_sweep(spec, runs=1, grid_stride=3, group_width=8)
+    widths = {(m.config.agent, m.config.params.get("expert")): m.config.protocol.get("group_width")
+              for m in plan.members}
+    assert widths[("ae", "free")] == widths[("ae_plus", "free")] == widths[("ddpg", None)] == 8
+    assert widths[("sac", None)] == 8
+    assert widths[("ae", "picnn")] is None and widths[("naf", None)] is None
+    assert widths[("sql", None)] == 8
+    assert plan.scale["group_width"] == 8
+    # The same sweep without the engine keeps its configurations' ids.
+    plain = sweeps.plan_sweep(spec, runs=1, grid_stride=3)
+    assert {m.config_id for m in plain.members if m.config.agent == "naf"} == {
+        m.config_id for m in plan.members if m.config.agent == "naf"}
+
+    def free_ae(members):
+        return {m.config_id for m in members
+                if m.config.agent == "ae" and m.config.params["expert"] == "free"}
+    assert free_ae(plain.members) and not free_ae(plain.members) & free_ae(plan.members)
+    with pytest.raises(sweeps.SweepError, match="--group-width: must be a positive integer"):
+        sweeps.plan_sweep(spec, group_width=0)
 
 
 GROUPED_SWEEP = """

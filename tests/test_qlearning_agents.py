@@ -231,9 +231,9 @@ def test_sql_soft_value_matches_the_integral_of_exp_q():
 
     axis = np.linspace(-2, 2, 400001)
     exact = math.log(np.trapezoid(np.exp(3.0 * bimodal_reward(axis)), axis))
-    assert abs(soft_value(q_of, 1, LOW, HIGH, 200_000).item() - exact) < 0.01
+    assert abs(soft_value(q_of, torch.rand(1, 200_000, 1), LOW, HIGH).item() - exact) < 0.01
     # With the study's 30 particles the estimate of the integral itself is unbiased.
-    small = soft_value(q_of, 4000, LOW, HIGH, 30)
+    small = soft_value(q_of, torch.rand(4000, 30, 1), LOW, HIGH)
     assert abs(math.log(torch.exp(small.double()).mean().item()) - exact) < 0.03
 
 

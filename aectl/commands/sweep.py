@@ -33,6 +33,10 @@ def create(
         "--diagnostics-every", metavar="N",
         help="record every run's training diagnostics (losses, mean Q, ...) every N steps "
              "(new configs)")] = None,
+    group_width: Annotated[Optional[int], typer.Option(
+        "--group-width", metavar="W",
+        help="train every run the group engine can stack in groups of W (8: docs/queue.md#groups; "
+             "new configs); the other agents' runs train alone")] = None,
     dry_run: Annotated[bool, typer.Option(
         "--dry-run", help="show what would be created and what it would cost; write nothing")] = False,
     job_limit: Annotated[Optional[int], typer.Option(
@@ -62,7 +66,7 @@ def create(
         spec = sweeps.load_sweep(source)
         with Ticker(f"building the configurations of {spec.name}") as ticker:
             plan = sweeps.plan_sweep(spec, runs=runs, train_steps=train_steps, grid_stride=grid_stride,
-                                     name=name, diagnostics_every=diagnostics_every,
+                                     name=name, diagnostics_every=diagnostics_every, group_width=group_width,
                                      job_limit=sweeps.DEFAULT_JOB_LIMIT if job_limit is None else job_limit,
                                      progress=ticker)
         groups = plan.groups()

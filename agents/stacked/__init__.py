@@ -13,6 +13,6 @@ state, as ``torch.optim.Adam`` keeps it), so that a member is checkpointed, eval
 recorded by the code that serves single runs. aectl/group_runner.py drives the groups.
 """
 
-from agents.stacked.registry import stackable, stackable_agents, stacked_agent
+from agents.stacked.registry import stacked_agent, unstackable
 
-__all__ = ["stackable", "stackable_agents", "stacked_agent"]
+__all__ = ["stacked_agent", "unstackable"]

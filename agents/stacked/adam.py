@@ -20,7 +20,7 @@ from typing import Sequence
 
 import torch
 
-from agents.stacked.parameters import member_view, stacked
+from agents.stacked.parameters import StackedParameters, member_view, named_in_order, stacked
 from agents.torch_internals import fused_adam_
 
 
@@ -41,6 +41,14 @@ class StackedAdam:
         if len(steps) != 1:
             raise ValueError(f"a group's optimisers must be at the same step, got {sorted(steps)}")
         self.step_count.fill_(steps.pop())
+
+    @classmethod
+    def of_stack(cls, stack: StackedParameters, module: torch.nn.Module,
+                 optimizers: Sequence[torch.optim.Optimizer]) -> "StackedAdam":
+        """Adam over the tensors of ``stack`` that the members' ``optimizers`` train, in their
+        order; ``module``: a member's network (the one ``stack`` stacks), which names them."""
+        names = named_in_order(module, optimizers[0].param_groups[0]["params"])
+        return cls([stack[name] for name in names], optimizers)
 
     def zero_grad(self) -> None:
         for p in self.params:

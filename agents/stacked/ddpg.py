@@ -20,7 +20,7 @@ from agents.ddpg import DDPG
 from agents.replay import Batch
 from agents.stacked.adam import StackedAdam
 from agents.stacked.base import StackedAgent
-from agents.stacked.parameters import StackedParameters, linear, named_in_order
+from agents.stacked.parameters import StackedParameters, linear
 from agents.torch_internals import foreach_lerp_
 
 
@@ -40,12 +40,10 @@ class StackedDDPG(StackedAgent):
         self.net = StackedParameters([m.net for m in self.members])
         self.target = StackedParameters([m.target for m in self.members], requires_grad=False)
         self.actor_params = self.net.under("shared", "actor_hidden", "actor_out")
-        self.actor_optimizer = self._adam([m.actor_optimizer for m in self.members])
-        self.critic_optimizer = self._adam([m.critic_optimizer for m in self.members])
-
-    def _adam(self, optimizers) -> StackedAdam:
-        names = named_in_order(self.members[0].net, optimizers[0].param_groups[0]["params"])
-        return StackedAdam([self.net[name] for name in names], optimizers)
+        self.actor_optimizer = StackedAdam.of_stack(
+            self.net, first.net, [m.actor_optimizer for m in self.members])
+        self.critic_optimizer = StackedAdam.of_stack(
+            self.net, first.net, [m.critic_optimizer for m in self.members])
 
     # -- the network, every member at once: inputs [S, B, ...] -------------------------------------
     @staticmethod

@@ -4,6 +4,12 @@ A linear layer's weight, [out, in] in ``nn.Linear``, is stacked as [S, in, out] 
 [S, 1, out], so that ``baddbmm(bias, x, weight)`` computes x W^T + b for every member at once from
 inputs x of [S, B, in]. Members are stacked from, and written back into, modules of identical
 structure; names are the modules' parameter names ("shared.fc.weight").
+
+A layer of 5 or more outputs is stacked with zero columns up to a multiple of 4, and ``linear``
+drops them from its result. The batched product rounds a member's slice the same at every position
+in the batch for 1 to 4 outputs and for multiples of 4, but not always for the other widths at small
+batches (5 to 7 outputs, one state: a mixture head acting); the zero columns get zero gradients, so
+Adam leaves them at zero.
 """
 
 from __future__ import annotations
@@ -12,20 +18,31 @@ from typing import Iterable, Sequence
 
 import torch
 from torch import nn
+from torch.nn import functional as F
+
+
+def padded_width(outputs: int) -> int:
+    """The stacked width of a layer of ``outputs`` outputs: up to 4 as it is, else a multiple of 4."""
+    return outputs if outputs <= 4 else -(-outputs // 4) * 4
 
 
 def stacked(tensors: Sequence[torch.Tensor]) -> torch.Tensor:
-    """Members' tensors as one: a weight [out, in] -> [S, in, out], a bias [out] -> [S, 1, out]."""
+    """Members' tensors as one: a weight [out, in] -> [S, in, out'], a bias [out] -> [S, 1, out'],
+    out' = ``padded_width(out)`` (zeros beyond out)."""
     if tensors[0].dim() == 2:
-        return torch.stack([t.detach().t() for t in tensors]).contiguous()
-    if tensors[0].dim() == 1:
-        return torch.stack([t.detach() for t in tensors]).unsqueeze(1).contiguous()
-    raise ValueError(f"cannot stack a tensor of shape {tuple(tensors[0].shape)}")
+        stack = torch.stack([t.detach().t() for t in tensors])
+    elif tensors[0].dim() == 1:
+        stack = torch.stack([t.detach() for t in tensors]).unsqueeze(1)
+    else:
+        raise ValueError(f"cannot stack a tensor of shape {tuple(tensors[0].shape)}")
+    outputs = stack.shape[-1]
+    return F.pad(stack, (0, padded_width(outputs) - outputs)).contiguous()
 
 
 def member_view(stack: torch.Tensor, member: int, like: torch.Tensor) -> torch.Tensor:
     """Member ``member``'s slice of ``stack`` in the shape of the module's own tensor ``like``."""
-    part = stack[member]
+    outputs = like.shape[0]
+    part = stack[member][..., :outputs]
     return part.t() if like.dim() == 2 else part.reshape(like.shape)
 
 
@@ -41,6 +58,8 @@ class StackedParameters:
         self.names = names
         self.tensors = {name: stacked([member[name] for member in named]).requires_grad_(requires_grad)
                         for name in names}
+        # Each layer's own number of outputs, which ``linear`` returns.
+        self.outputs = {name: named[0][name].shape[0] for name in names}
 
     def __getitem__(self, name: str) -> torch.Tensor:
         return self.tensors[name]
@@ -61,7 +80,15 @@ class StackedParameters:
 
 def linear(x: torch.Tensor, parameters: StackedParameters, layer: str) -> torch.Tensor:
     """The layer named ``layer`` for every member: x [S, B, in] -> [S, B, out]."""
-    return torch.baddbmm(parameters[layer + ".bias"], x, parameters[layer + ".weight"])
+    weight, bias = parameters[layer + ".weight"], parameters[layer + ".bias"]
+    outputs = parameters.outputs[layer + ".weight"]
+    if outputs == 1:
+        # One output column (a value head): products and a sum along each row, forward and
+        # backward faster than a batched product of one column from 10 rows up (5 to 7 times at
+        # the 960 rows of a ranking of sampled actions), and a row's bits are its own.
+        return (x * weight.transpose(1, 2)).sum(-1, keepdim=True) + bias
+    y = torch.baddbmm(bias, x, weight)
+    return y if y.shape[-1] == outputs else y[..., :outputs]
 
 
 def named_in_order(module: nn.Module, parameters: Iterable[nn.Parameter]) -> list[str]:

@@ -11,17 +11,22 @@ from agents.base import Agent
 
 def _classes() -> dict:
     # Imported on use: importing agents/ must not import the group engine.
+    from agents.stacked.actor_critic import StackedActorCritic
+    from agents.stacked.actor_expert import StackedActorExpert, StackedActorExpertPlus
     from agents.stacked.ddpg import StackedDDPG
     from agents.stacked.soft_actor_critic import StackedSoftActorCritic
-    return {"ddpg": StackedDDPG, "sac": StackedSoftActorCritic}
+    from agents.stacked.sql import StackedSoftQLearning
+    return {"ac": StackedActorCritic, "ae": StackedActorExpert, "ae_plus": StackedActorExpertPlus,
+            "ddpg": StackedDDPG, "sac": StackedSoftActorCritic, "sql": StackedSoftQLearning}
 
 
-def stackable(agent_key: str) -> bool:
-    return agent_key in _classes()
-
-
-def stackable_agents() -> list[str]:
-    return list(_classes())
+def unstackable(agent_key: str, params) -> str | None:
+    """Why the group engine cannot train runs of this agent with these parameters, or None."""
+    stacked_class = _classes().get(agent_key)
+    if stacked_class is None:
+        return f"the group engine does not train {agent_key!r} yet (it trains {', '.join(_classes())})"
+    reason = getattr(stacked_class, "unstackable", lambda params: None)(params)
+    return None if reason is None else f"the group engine does not train {agent_key!r} with {reason}"
 
 
 def per_member_params(agent_key: str) -> tuple[str, ...]:
