@@ -130,6 +130,24 @@ def test_a_figure_finds_its_series_in_any_sweep_holding_their_configs(url):
     assert set(_means(drawn.figure)) == {"Actor-Expert"} and "train_steps=40" in drawn.scale
 
 
+def test_a_sweep_of_the_group_engine_serves_the_figures_at_its_width(url):
+    db = SyntheticDB(url)
+    plant(db, "bimodal-eval-action", "grouped", scale={**SMALL, "group_width": 8})
+    db.engine.dispose()
+    drawn = _draw(url, "9.2")
+    assert drawn.missing == [] and "group_width=8" in drawn.scale
+    assert set(_means(drawn.figure)) == set(EVAL_ACTION)
+
+    # A figure lacking series asks for them at the width of those it found.
+    half = url.replace("figures.db", "half.db")
+    db = SyntheticDB(half)
+    plant(db, "bimodal-eval-action", "grouped", scale={**SMALL, "group_width": 8}, labels=EVAL_ACTION[:2])
+    db.engine.dispose()
+    with pytest.raises(ReportError) as refused:
+        _draw(half, "9.2")
+    assert str(refused.value).endswith("--runs 2 --train-steps 35 --grid-stride 6 --group-width 8")
+
+
 def test_a_sweep_holding_more_settings_draws_only_the_series_own(url):
     db = SyntheticDB(url)
     ids = plant(db, "bimodal-ae", "wide", scale={**SMALL, "grid_stride": 3})     # 3 x 3 settings

@@ -34,7 +34,9 @@ from aectl.db import Config, Sweep, SweepMember
 from aectl.reports.data import ReportError, json_object
 
 # What of a sweep's scale changes its configurations (``runs`` only adds seeds).
-IDENTITY_SCALE = ("train_steps", "grid_stride")
+# The scale settings that make other configurations (and so other config ids) of a preset's
+# experiment; --runs does not.
+IDENTITY_SCALE = ("train_steps", "grid_stride", "group_width")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -114,15 +116,15 @@ def definitions(series, env: str) -> list[Definition]:
 
 
 @functools.lru_cache(maxsize=None)
-def planned_configs(definition: Definition, train_steps: int | None,
-                    grid_stride: int | None) -> frozenset[str]:
+def planned_configs(definition: Definition, train_steps: int | None, grid_stride: int | None,
+                    group_width: int | None = None) -> frozenset[str]:
     """The config ids a definition's experiment plans at a sweep's scale."""
     from aectl.sweeps import plan_sweep
 
     spec = _preset(definition.preset)
     experiment = next(e for e in spec.experiments if e.env == definition.env and e.label == definition.label)
     plan = plan_sweep(dataclasses.replace(spec, experiments=(experiment,)), train_steps=train_steps,
-                      grid_stride=grid_stride)
+                      grid_stride=grid_stride, group_width=group_width)
     return frozenset(member.config_id for member in plan.members)
 
 
@@ -230,7 +232,7 @@ def _included(spec_text: str | None) -> list[str]:
 def create_command(preset: str, scale: dict, taken: Iterable[str]) -> str:
     """The command that creates a preset's sweep at a scale, with a free name when its own is taken."""
     flags = "".join(f" --{key.replace('_', '-')} {scale[key]}"
-                    for key in ("runs", "train_steps", "grid_stride") if scale.get(key))
+                    for key in ("runs", *IDENTITY_SCALE) if scale.get(key))
     taken = set(taken)
     name = ""
     if preset in taken:
