@@ -27,7 +27,7 @@ import platform
 import tempfile
 import time
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Callable
 
 from aectl import __version__
 from aectl.build import code_fingerprint
@@ -117,12 +117,7 @@ def measure(config: RunConfig) -> RunCost:
         run.begin(evaluate=False)
         for _ in range(batch + WARM_UP_UPDATES):
             run.step()
-        steps, started = 0, time.perf_counter()
-        while steps < TIMED_STEPS[1] and (steps < TIMED_STEPS[0]
-                                          or time.perf_counter() - started < TIMED_SECONDS):
-            run.step()
-            steps += 1
-        step_s = (time.perf_counter() - started) / steps
+        step_s = _seconds_per_step(run.step, TIMED_SECONDS)
         evaluation_s = _evaluation_seconds(run)
     except (Diverged, RuntimeError, ValueError) as error:
         # A setting that diverges within a few steps (non-finite numbers can also make an operation
@@ -136,6 +131,18 @@ def measure(config: RunConfig) -> RunCost:
     return RunCost(step_s, evaluation_s, load)
 
 
+def _seconds_per_step(step: Callable[[], None], budget_s: float,
+                      going: Callable[[], bool] = lambda: True) -> float:
+    """The mean time of ``step`` over TIMED_STEPS[0] to TIMED_STEPS[1] calls, stopping once
+    ``budget_s`` has passed after the first number (or once ``going()`` is false)."""
+    steps, started = 0, time.perf_counter()
+    while going() and steps < TIMED_STEPS[1] and (steps < TIMED_STEPS[0]
+                                                  or time.perf_counter() - started < budget_s):
+        step()
+        steps += 1
+    return (time.perf_counter() - started) / max(steps, 1)
+
+
 def _group_seconds(probe: RunConfig, width: int) -> tuple[float, float]:
     """One member's share of a training step and of an evaluation of a full group of ``probe``
     (seeds 0 .. width - 1); members that diverge end, as in a worker's group."""
@@ -147,12 +154,7 @@ def _group_seconds(probe: RunConfig, width: int) -> tuple[float, float]:
             run.begin(evaluate=False)
         for _ in range(probe.protocol["batch_size"] + WARM_UP_UPDATES):
             group.step()
-        steps, started = 0, time.perf_counter()
-        while any(group.live) and steps < TIMED_STEPS[1] and (
-                steps < TIMED_STEPS[0] or time.perf_counter() - started < TIMED_SECONDS * width):
-            group.step()
-            steps += 1
-        step_s = (time.perf_counter() - started) / max(steps, 1) / width
+        step_s = _seconds_per_step(group.step, TIMED_SECONDS * width, going=lambda: any(group.live)) / width
         if isinstance(group.runs[0].evaluate.episodes, GymEpisodes):
             return step_s, _evaluation_seconds(group.runs[0])   # evaluated member by member
         started = time.perf_counter()

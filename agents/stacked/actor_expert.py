@@ -103,8 +103,7 @@ class StackedActorExpert(StackedAgent):
         """Replace the first ``uniform_fraction`` of each state's samples by uniform actions."""
         n_uniform = int(self.params.num_samples * self.params.uniform_fraction)
         if n_uniform:
-            shape = samples[0, :, :n_uniform].shape
-            uniform = torch.stack([torch.rand(shape, generator=g) for g in self.generators])
+            uniform = networks.member_draws(torch.rand, self.generators, *samples[0, :, :n_uniform].shape)
             samples[:, :, :n_uniform] = uniform_in_box(uniform, self.low, self.high)
         return samples
 

@@ -51,18 +51,24 @@ def greedy(head: MixturePolicyHead, outputs: torch.Tensor) -> torch.Tensor:
     return head.to_box(head.per_component(raw_means).gather(2, heaviest).squeeze(2))
 
 
+def member_draws(draw: Callable[..., torch.Tensor], generators: Sequence[torch.Generator],
+                 *shape: int) -> torch.Tensor:
+    """``draw(shape, generator=g)`` (``torch.rand``, ``torch.randn``) for every member from its own
+    generator, stacked: [S, *shape]."""
+    return torch.stack([draw(shape, generator=g) for g in generators])
+
+
 def sample(policy: GaussianMixture, n: int, generators: Sequence[torch.Generator]) -> torch.Tensor:
     """n actions per state from every member's mixture (weights [S, B, K]), [S, B, n, D], clipped
     to the box. Each member draws its components, then its noise, from its own generator, as
     ``GaussianMixture.sample`` draws them from torch's."""
-    components, noise = [], []
-    dim = policy.means.shape[-1]
-    for weights, generator in zip(policy.weights, generators):
-        components.append(torch.multinomial(weights, n, replacement=True, generator=generator))
-        noise.append(torch.randn(weights.shape[0], n, dim, generator=generator))
-    index = torch.stack(components).unsqueeze(-1).expand(-1, -1, -1, dim)
+    components = torch.stack([torch.multinomial(weights, n, replacement=True, generator=g)
+                              for weights, g in zip(policy.weights, generators)])
+    batch, dim = policy.weights.shape[1], policy.means.shape[-1]
+    noise = member_draws(torch.randn, generators, batch, n, dim)
+    index = components.unsqueeze(-1).expand(-1, -1, -1, dim)
     means, stds = policy.means.gather(2, index), policy.stds.gather(2, index)
-    return torch.clamp(means + stds * torch.stack(noise), policy.low, policy.high)
+    return torch.clamp(means + stds * noise, policy.low, policy.high)
 
 
 def member_means(values: torch.Tensor) -> torch.Tensor:

@@ -25,6 +25,7 @@ from agents.replay import Batch
 from agents.soft_actor_critic import SoftActorCritic, squashed_log_prob
 from agents.stacked.adam import StackedAdam
 from agents.stacked.base import StackedAgent
+from agents.stacked.networks import member_draws
 from agents.stacked.parameters import StackedParameters, linear
 from agents.torch_internals import foreach_lerp_
 
@@ -64,7 +65,7 @@ class StackedSoftActorCritic(StackedAgent):
 
     def noise(self, rows: int) -> torch.Tensor:
         """Standard normal noise [S, rows, D], each member's from its own generator."""
-        return torch.stack([torch.randn(rows, self.action_dim, generator=g) for g in self.generators])
+        return member_draws(torch.randn, self.generators, rows, self.action_dim)
 
     def rsample(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         mean, log_std = self.mean_and_log_std(obs)

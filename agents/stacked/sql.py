@@ -24,7 +24,7 @@ from agents.replay import Batch
 from agents.sql import SQUASH_EPS, SoftQLearning, soft_value, stein_direction
 from agents.stacked.adam import StackedAdam
 from agents.stacked.base import StackedAgent
-from agents.stacked.networks import member_means
+from agents.stacked.networks import member_draws, member_means
 from agents.stacked.parameters import StackedParameters, linear
 from agents.torch_internals import foreach_lerp_
 
@@ -70,16 +70,12 @@ class StackedSoftQLearning(StackedAgent):
     def squash(self, obs: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
         return squash_to_box(self.mlp(self.sampler, torch.cat([obs, z], -1)), self.center, self.half_range)
 
-    def draws(self, draw, *shape: int) -> torch.Tensor:
-        """``draw(shape, generator)`` of every member, from its own generator, stacked."""
-        return torch.stack([draw(shape, generator=g) for g in self.generators])
-
     # -- acting ------------------------------------------------------------------------------------
     @torch.no_grad()
     def act(self, obs: np.ndarray) -> np.ndarray:
         """One sampler output per member plus its OU noise, from observations [S, obs_dim]."""
         states = torch.from_numpy(obs).unsqueeze(1)
-        actions = self.squash(states, self.draws(torch.randn, 1, self.action_dim))[:, 0]
+        actions = self.squash(states, member_draws(torch.randn, self.generators, 1, self.action_dim))[:, 0]
         return np.stack([member.with_ou_noise(action) for member, action in zip(self.members, actions)])
 
     # -- learning ----------------------------------------------------------------------------------
@@ -97,7 +93,8 @@ class StackedSoftQLearning(StackedAgent):
     def update_q(self, batch: Batch) -> tuple[torch.Tensor, torch.Tensor]:
         p = self.params
         with torch.no_grad():
-            uniform = self.draws(torch.rand, batch.obs.shape[1], p.value_particles, self.action_dim)
+            uniform = member_draws(torch.rand, self.generators,
+                                   batch.obs.shape[1], p.value_particles, self.action_dim)
             if batch.not_done.any():
                 next_v = soft_value(lambda a: self.q_value(self.q_target, batch.next_obs, a),
                                     uniform, self.low, self.high)
@@ -114,7 +111,8 @@ class StackedSoftQLearning(StackedAgent):
     def update_sampler(self, obs: torch.Tensor) -> torch.Tensor:
         k = self.num_updated
         states = obs.unsqueeze(2).expand(-1, -1, self.params.svgd_particles, -1)
-        z = self.draws(torch.randn, obs.shape[1], self.params.svgd_particles, self.action_dim)
+        z = member_draws(torch.randn, self.generators,
+                         obs.shape[1], self.params.svgd_particles, self.action_dim)
         updated = self.squash(states[:, :, :k], z[:, :, :k])
         with torch.no_grad():
             fixed = self.squash(states[:, :, k:], z[:, :, k:])
