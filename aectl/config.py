@@ -117,7 +117,7 @@ class RunConfig:
         obs_space, action_space = _spaces(env, gym_id, json.dumps(env_kwargs, sort_keys=True))
         agent_cls.check_environment(obs_space, action_space, parsed)
         checked_protocol = protocol_for(env, protocol)
-        if checked_protocol.get("group_width") and (reason := unstackable(agent, parsed)) is not None:
+        if checked_protocol.get("group_width") and (reason := unstackable(agent)) is not None:
             raise ConfigError(f"protocol group_width: {reason}")
         return cls(agent, env, gym_id, env_kwargs, dataclasses.asdict(parsed), checked_protocol)
 

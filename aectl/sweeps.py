@@ -381,16 +381,14 @@ def plan_sweep(spec: SweepSpec, *, runs: int | None = None, train_steps: int | N
             protocol["train_steps"] = train_steps
         if diagnostics_every is not None:
             protocol["diagnostics_every"] = diagnostics_every
+        if group_width is not None and unstackable(experiment.agent) is None:
+            protocol["group_width"] = group_width
         seeds = _seeds(spec, experiment, runs)
         for env_kwargs in expand_grid(coarsen(experiment.env_kwargs, grid_stride)):
             for params in expand_grid(coarsen(experiment.params, grid_stride)):
                 try:
                     config = RunConfig.build(experiment.agent, experiment.env, params, env_kwargs,
                                              protocol, experiment.env_id)
-                    if group_width is not None and unstackable(config.agent, config.agent_params()) is None:
-                        config = RunConfig.build(experiment.agent, experiment.env, params, env_kwargs,
-                                                 {**protocol, "group_width": group_width},
-                                                 experiment.env_id)
                 except USER_ERRORS as error:
                     part = ".env_kwargs" if isinstance(error, UnknownEnvironment) and env_kwargs else ""
                     raise SweepError(f"{experiment.where}{part}: {error} (at "

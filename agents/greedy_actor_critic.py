@@ -68,8 +68,8 @@ class GreedyActorCriticParams(AgentParams):
 
 
 def gaussian_entropy(policy: GaussianMixture) -> torch.Tensor:
-    """Entropy of a one-component policy, [B]: sum_k log sigma_k + D/2 log(2 pi e)."""
-    log_stds = policy.log_std()[:, 0]
+    """Entropy of a one-component policy, [..., B]: sum_k log sigma_k + D/2 log(2 pi e)."""
+    log_stds = policy.log_std()[..., 0, :]
     return log_stds.sum(-1) + 0.5 * log_stds.shape[-1] * math.log(2 * math.pi * math.e)
 
 

@@ -104,11 +104,13 @@ class WireFittingNetwork(nn.Module):
 
 def interpolate(point_actions: torch.Tensor, point_values: torch.Tensor, smoothing: torch.Tensor,
                 actions: torch.Tensor) -> torch.Tensor:
-    """The wire-fitting interpolation: point actions [B, m, D], values [B, m], c [m], actions [B, D]."""
-    distance = ((actions.unsqueeze(1) - point_actions) ** 2).sum(-1)                 # [B, m]
-    value_gap = point_values.max(dim=1, keepdim=True).values - point_values          # >= 0
+    """The wire-fitting interpolation: point actions [..., B, m, D], values [..., B, m], c [m] (or
+    [..., 1, m]), actions [..., B, D], returning [..., B] (the leading dimensions: a group's members,
+    agents/stacked/)."""
+    distance = ((actions.unsqueeze(-2) - point_actions) ** 2).sum(-1)                # [..., B, m]
+    value_gap = point_values.max(dim=-1, keepdim=True).values - point_values         # >= 0
     weights = 1.0 / (distance + smoothing * value_gap + SMOOTHING_EPS)
-    return (weights * point_values).sum(1) / weights.sum(1)
+    return (weights * point_values).sum(-1) / weights.sum(-1)
 
 
 @register

@@ -2,6 +2,7 @@
 
     python benchmarks/group_engine.py                       # DDPG on Bimodal and Pendulum
     python benchmarks/group_engine.py --envs Pendulum --steps 2000 --repeats 5 --members 8
+    python benchmarks/group_engine.py --agents ae --params expert=picnn     # Actor-Expert with PICNN
     python benchmarks/group_engine.py --outcomes 30      # where 30 group-trained Bimodal runs end
     python benchmarks/group_engine.py --outcomes 30 --label "Soft Actor-Critic (mean action)"
 
@@ -27,6 +28,7 @@ from _standalone import HERE  # first: imports the project's packages, not this 
 
 import argparse
 import importlib.util
+import json
 import os
 import statistics
 import time
@@ -55,8 +57,8 @@ def timed(work) -> float:
     return time.perf_counter() - started
 
 
-def measure(agent: str, env: str, steps: int, members: int, repeats: int) -> dict:
-    config = RunConfig.build(agent, env, protocol={"train_steps": steps})
+def measure(agent: str, env: str, steps: int, members: int, repeats: int, params: dict) -> dict:
+    config = RunConfig.build(agent, env, params=params, protocol={"train_steps": steps})
     seeds = range(members)
     single, group, ratios = [], [], []
     for _ in range(repeats):
@@ -94,6 +96,14 @@ def outcomes(runs: int, label: str) -> None:
           + f", score {scores.mean():.4f} ± {scores.std(ddof=1) / np.sqrt(runs):.4f}")
 
 
+def _parameter(item: str) -> tuple[str, object]:
+    name, _, text = item.partition("=")
+    try:
+        return name, json.loads(text)
+    except json.JSONDecodeError:
+        return name, text
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--agents", nargs="+", default=["ddpg"])
@@ -105,19 +115,23 @@ def main() -> None:
     parser.add_argument("--outcomes", type=int, metavar="N", help="train N Bimodal runs in groups "
                         "and print where they end, instead of timing")
     parser.add_argument("--label", default="DDPG", help="with --outcomes: the Table A.1 variant")
+    parser.add_argument("--params", nargs="+", default=[], metavar="NAME=VALUE",
+                        help="parameters of every agent timed (expert=picnn; a number is read as one)")
     args = parser.parse_args()
+    params = dict(_parameter(item) for item in args.params)
     torch.set_num_threads(1)
     if args.outcomes:
         outcomes(args.outcomes, args.label)
         return
-    print(f"group width {GROUP_WIDTH}, {args.members} members, load average before: "
+    print(f"group width {GROUP_WIDTH}, {args.members} members, parameters {params or 'the defaults'}, "
+          f"load average before: "
           f"{' '.join(f'{x:.1f}' for x in os.getloadavg())}")
     print(f"{'agent':8} {'env':10} {'single run-steps/s':>19} {'group run-steps/s':>18} "
           f"{'ratio':>6}  ratio range")
     for agent in args.agents:
         for env in args.envs:
             steps = args.steps or {"Bimodal": 750}.get(env, 1000)
-            m = measure(agent, env, steps, args.members, args.repeats)
+            m = measure(agent, env, steps, args.members, args.repeats, params)
             print(f"{agent:8} {env:10} {m['single']:19.0f} {m['group']:18.0f} {m['ratio']:6.2f}  "
                   f"{m['spread'][0]:.2f}-{m['spread'][1]:.2f}")
     print(f"load average after: {' '.join(f'{x:.1f}' for x in os.getloadavg())}")

@@ -10,8 +10,10 @@ import torch
 from aectl.config import RunConfig
 from aectl.group_runner import GroupRun, group_kind, run_group
 from aectl.runner import Run, RunInterrupted
+from agents.naf import advantage
 from agents.stacked.adam import StackedAdam
 from agents.stacked.parameters import StackedParameters, linear
+from agents.wire_fitting import interpolate
 
 SHORT = {"train_steps": 60, "eval_every": 10}
 
@@ -56,6 +58,17 @@ def ae_separate_ou(actor_lr=1e-3):
               ascent_for_target=True)
 
 
+def ae_picnn(actor_lr=1e-3):
+    """Actor-Expert with the input-concave Expert, whose Wz the stack keeps non-negative."""
+    return ae(actor_lr, expert="picnn", architecture="separate")
+
+
+def ae_plus_picnn_pendulum(actor_lr=1e-3):
+    """Actor-Expert+ with the PICNN Expert, shared layer, where transitions bootstrap."""
+    return RunConfig.build("ae_plus", "Pendulum", params={"actor_lr": actor_lr, "expert": "picnn"},
+                           protocol={"train_steps": 60, "eval_every": 30})
+
+
 def ae_plus(actor_lr=1e-3, **params):
     return RunConfig.build("ae_plus", "Bimodal", params={"actor_lr": actor_lr, **params}, protocol=SHORT)
 
@@ -78,7 +91,74 @@ def sql_pendulum(actor_lr=1e-3):
                            protocol={"train_steps": 60, "eval_every": 30})
 
 
-STACKED = [ddpg, sac, ae, ae_separate_ou, ae_plus, ac_mean, sql, sql_pendulum]
+def qt_opt(expert_lr=1e-2, **params):
+    return RunConfig.build("qt_opt", "Bimodal", params={"expert_lr": expert_lr, **params}, protocol=SHORT)
+
+
+def qt_opt_unimodal_ou(expert_lr=1e-2):
+    return qt_opt(expert_lr, num_components=1, exploration="ou")
+
+
+def qt_opt_pendulum(expert_lr=1e-2):
+    """QT-Opt where transitions bootstrap: the target's search runs."""
+    return RunConfig.build("qt_opt", "Pendulum", params={"expert_lr": expert_lr},
+                           protocol={"train_steps": 60, "eval_every": 30})
+
+
+def picnn(expert_lr=1e-2, **params):
+    return RunConfig.build("picnn", "Bimodal", params={"expert_lr": expert_lr, **params}, protocol=SHORT)
+
+
+def picnn_pendulum(expert_lr=1e-2):
+    """PICNN where transitions bootstrap: bundle entropy on the target network runs."""
+    return RunConfig.build("picnn", "Pendulum", params={"expert_lr": expert_lr},
+                           protocol={"train_steps": 60, "eval_every": 30})
+
+
+def greedy_ac(actor_lr=1e-3, **params):
+    return RunConfig.build("greedy_ac", "Bimodal", params={"actor_lr": actor_lr, **params}, protocol=SHORT)
+
+
+def greedy_ac_pendulum(actor_lr=1e-3):
+    return RunConfig.build("greedy_ac", "Pendulum", params={"actor_lr": actor_lr},
+                           protocol={"train_steps": 60, "eval_every": 30})
+
+
+def optimal_q(expert_lr=1e-2):
+    return RunConfig.build("optimal_q", "Bimodal", params={"expert_lr": expert_lr}, protocol=SHORT)
+
+
+def optimal_q_pendulum(expert_lr=1e-2):
+    """Optimal Q where transitions bootstrap: 32 distinct next states, scored one at a time (one
+    evaluation episode: each of its 200 steps scores the grid)."""
+    return RunConfig.build("optimal_q", "Pendulum", params={"expert_lr": expert_lr},
+                           protocol={"train_steps": 36, "eval_every": 36, "eval_episodes": 1})
+
+
+def naf(expert_lr=1e-2, **params):
+    return RunConfig.build("naf", "Bimodal", params={"expert_lr": expert_lr, **params}, protocol=SHORT)
+
+
+def naf_pendulum(expert_lr=1e-2):
+    return RunConfig.build("naf", "Pendulum", params={"expert_lr": expert_lr},
+                           protocol={"train_steps": 60, "eval_every": 30})
+
+
+def wire_fitting(expert_lr=1e-2, **params):
+    return RunConfig.build("wire_fitting", "Bimodal", params={"expert_lr": expert_lr, **params},
+                           protocol=SHORT)
+
+
+def wire_fitting_pendulum(expert_lr=1e-2):
+    """Wire-fitting with 1,000 control points where transitions bootstrap."""
+    return RunConfig.build("wire_fitting", "Pendulum", params={"expert_lr": expert_lr},
+                           protocol={"train_steps": 60, "eval_every": 30})
+
+
+STACKED = [ddpg, sac, ae, ae_separate_ou, ae_picnn, ae_plus_picnn_pendulum, ae_plus, ac_mean, sql,
+           sql_pendulum, qt_opt, qt_opt_unimodal_ou, qt_opt_pendulum, picnn, picnn_pendulum, naf,
+           naf_pendulum, wire_fitting, wire_fitting_pendulum, greedy_ac, greedy_ac_pendulum,
+           optimal_q, optimal_q_pendulum]
 
 
 @pytest.mark.parametrize("build", STACKED, ids=lambda build: build.__name__)
@@ -111,7 +191,9 @@ def test_a_diverging_member_ends_as_diverged_and_changes_nothing_for_the_others(
     assert not results[0][0].diverged and results[0][0].eval_steps[-1] == 60
 
 
-@pytest.mark.parametrize("build", [ddpg, sac, ae_plus, ac, sql], ids=lambda build: build.__name__)
+@pytest.mark.parametrize("build", [ddpg, sac, ae_plus, ae_picnn, ac, sql, qt_opt, picnn, naf,
+                                   wire_fitting, greedy_ac],
+                         ids=lambda build: build.__name__)
 def test_a_member_stopped_in_one_group_resumes_bitwise_in_another(build):
     x, y, z = ([build(1e-3)], 0), ([build(1e-2)], 1), ([build(1e-4)], 2)
     uninterrupted = run_group([x, y])[0]
@@ -180,10 +262,6 @@ def test_only_runs_of_one_kind_share_a_group():
     assert group_kind(ddpg(1e-3)) != group_kind(ddpg(1e-3, tau=0.1))
     with pytest.raises(ValueError, match="one kind"):
         GroupRun([([ddpg()], 0), ([ddpg(steps={"train_steps": 80})], 1)])
-    with pytest.raises(ValueError, match="does not stack"):
-        GroupRun([([RunConfig.build("naf", "Bimodal", protocol=SHORT)], 0)])
-    with pytest.raises(ValueError, match="does not stack ae with the PICNN Expert"):
-        GroupRun([([ae(expert="picnn")], 0)])
 
 
 def test_a_group_of_ddpg_runs_learns_the_bimodal_bandit():
@@ -207,12 +285,11 @@ def test_a_protocols_group_width_runs_a_single_job_as_a_group_of_that_width():
                                                          run(ddpg(1e-3), 0).episode_returns)
 
 
-def test_group_width_is_refused_for_an_agent_the_group_engine_does_not_train():
-    from aectl.config import ConfigError
-    with pytest.raises(ConfigError, match="group_width: the group engine does not train 'naf'"):
-        RunConfig.build("naf", "Bimodal", protocol={"group_width": 8})
-    with pytest.raises(ConfigError, match="does not train 'ae' with the PICNN Expert"):
-        RunConfig.build("ae", "Bimodal", params={"expert": "picnn"}, protocol={"group_width": 8})
+def test_every_agent_of_the_study_has_a_stacked_form():
+    from agents.registry import agent_keys
+    from agents.stacked import unstackable
+    assert len(agent_keys()) == 12 and all(unstackable(key) is None for key in agent_keys())
+    assert "does not train 'no_such_agent' yet" in unstackable("no_such_agent")
 
 
 @pytest.mark.parametrize("outputs", [1, 2, 3, 4, 5, 6, 7, 9, 13, 26, 33, 200])
@@ -243,13 +320,11 @@ def test_group_width_on_a_sweep_groups_the_runs_the_engine_stacks_and_leaves_the
               for m in plan.members}
     assert widths[("ae", "free")] == widths[("ae_plus", "free")] == widths[("ddpg", None)] == 8
     assert widths[("sac", None)] == 8
-    assert widths[("ae", "picnn")] is None and widths[("naf", None)] is None
-    assert widths[("sql", None)] == 8
+    assert widths[("ae", "picnn")] == widths[("picnn", None)] == widths[("optimal_q", None)] == 8
+    assert widths[("sql", None)] == widths[("qt_opt", None)] == widths[("naf", None)] == 8
+    assert widths[("wire_fitting", None)] == 8
     assert plan.scale["group_width"] == 8
-    # The same sweep without the engine keeps its configurations' ids.
     plain = sweeps.plan_sweep(spec, runs=1, grid_stride=3)
-    assert {m.config_id for m in plain.members if m.config.agent == "naf"} == {
-        m.config_id for m in plan.members if m.config.agent == "naf"}
 
     def free_ae(members):
         return {m.config_id for m in members
@@ -367,3 +442,77 @@ def test_a_group_stopped_by_a_signal_is_released_whole_and_each_run_resumes_bitw
     for (_, seed), (config, curve, returns) in recorded_runs(url).items():
         alone = run(config, seed)
         assert (curve, returns) == (alone.eval_means, alone.episode_returns), (config.agent, seed)
+
+
+def _pendulum(agent, **params):
+    return RunConfig.build(agent, "Pendulum", params=params, protocol={"train_steps": 60, "eval_every": 30})
+
+
+def _naf_q(stack, obs, actions):
+    mu, v, lower = stack.forward(stack.net, obs)
+    return v + advantage(actions, mu, lower)
+
+
+def _wire_fitting_q(stack, obs, actions):
+    return interpolate(*stack.wires(stack.net, obs), torch.sigmoid(stack.net["smoothing_logits"]), actions)
+
+
+# For each agent, Q at states [S, B, obs] and actions [S, B, D] from the stack, and from a member's
+# own network at its slice.
+STACKED_AND_SINGLE_Q = {
+    "qt_opt": (lambda stack, obs, a: stack.q_of_actions(stack.q, obs)(a),
+               lambda agent, obs, a: agent.q(obs, a)),
+    "naf": (_naf_q, lambda agent, obs, a: agent.net.q(obs, a)),
+    "wire_fitting": (_wire_fitting_q, lambda agent, obs, a: agent.net(obs, a)),
+    "picnn": (lambda stack, obs, a: stack.q_value(stack.q, obs, a), lambda agent, obs, a: agent.q(obs, a)),
+    "optimal_q": (lambda stack, obs, a: stack.q_of_actions(stack.q, obs)(a),
+                  lambda agent, obs, a: agent.q(obs, a)),
+    "ae": (lambda stack, obs, a: stack.q_of_actions(stack.net, obs, stack.expert_features(stack.net, obs))(a),
+           lambda agent, obs, a: agent.net.q(obs, a)),
+}
+
+
+@pytest.mark.parametrize("agent, params", [("qt_opt", {}), ("naf", {}), ("wire_fitting", {}), ("picnn", {}),
+                                           ("optimal_q", {}),
+                                           ("ae", {"expert": "picnn"}),
+                                           ("ae", {"expert": "picnn", "architecture": "separate"})])
+def test_the_stacked_network_computes_each_members_own_q(agent, params):
+    members = [([_pendulum(agent, expert_lr=lr, **params)], seed)
+               for seed, lr in enumerate((1e-2, 1e-3, 1e-4))]
+    torch.manual_seed(1)
+    obs, actions = torch.randn(8, 5, 3), torch.rand(8, 5, 1) * 4 - 2
+    stacked_q, single_q = STACKED_AND_SINGLE_Q[agent]
+    with GroupRun(members) as group:
+        with torch.no_grad():
+            together = stacked_q(group.stack, obs, actions)
+            alone = [single_q(run.agent, obs[i], actions[i]) for i, run in enumerate(group.runs)]
+    assert together.shape == (8, 5)
+    for i, q in enumerate(alone):
+        assert torch.allclose(together[i], q, rtol=1e-5, atol=1e-6), (i, together[i], q)
+    assert not torch.allclose(alone[0], alone[1])   # members are different networks
+
+
+def test_a_stacked_picnn_expert_stays_concave_in_the_action():
+    """After training, every member's non-negative PICNN weights are >= 0, as its single run keeps them."""
+    members = [([_pendulum("ae", expert="picnn", expert_lr=0.05)], seed) for seed in range(2)]
+    with GroupRun(members) as group:
+        group.train()
+        for i, run in enumerate(group.runs):
+            group.stack.write_back(i)
+            expert = run.agent.net.expert
+            assert (expert.z1.weight >= 0).all() and (expert.z2.weight >= 0).all()
+            assert (expert.z1.weight == 0).any()   # the clipping acted: the step alone made some negative
+
+
+def test_the_stacked_bundle_search_finds_each_members_own_maximiser():
+    """From the same starts, up to the rounding of the bundle steps (about 6e-6 here)."""
+    members = [([_pendulum("picnn", expert_lr=lr)], seed) for seed, lr in enumerate((1e-2, 1e-3))]
+    torch.manual_seed(3)
+    obs = torch.randn(8, 5, 3)
+    with GroupRun(members) as group:
+        starts = [torch.Generator().manual_seed(7) for _ in range(8)]
+        together = group.stack.argmax(group.stack.q, obs, starts)
+        for i, run in enumerate(group.runs):
+            torch.manual_seed(7)   # the single run starts from torch's generator
+            alone = run.agent.q.argmax(obs[i], run.agent.params.bundle_iters)
+            assert torch.allclose(together[i], alone, rtol=0, atol=1e-4), (together[i], alone)

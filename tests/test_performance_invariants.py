@@ -374,4 +374,6 @@ def test_freed_tensor_memory_stays_in_the_heap_for_reuse():
     assert mapped == 1                  # glibc's default: a block this large is mapped (unmapped when freed)
     mapped, heap_growth = seen["keep"]
     assert mapped == 0                  # kept: it comes from the heap ...
-    assert heap_growth >= 20_000_000    # ... which keeps it after it is freed, for the next update
+    # ... which keeps it after it is freed, for the next update (nearly all of the 20 MB: free space
+    # the heap already held at its top is reused, 36 KB in one run).
+    assert heap_growth >= 19_000_000

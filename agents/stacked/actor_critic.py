@@ -98,9 +98,7 @@ class StackedActorCritic(StackedAgent):
             target = batch.rewards + self.params.gamma * batch.not_done * next_q
         q = self.q(self.critic, batch.obs, batch.actions)
         losses = (q - target).pow(2).mean(dim=1)   # each member's own mean squared error
-        self.critic_optimizer.zero_grad()
-        losses.sum().backward()
-        self.critic_optimizer.step()
+        self.critic_optimizer.descend(losses)
         return losses.detach(), q.detach()
 
     def update_actor(self, obs: torch.Tensor) -> tuple[torch.Tensor, GaussianMixture]:
@@ -111,7 +109,5 @@ class StackedActorCritic(StackedAgent):
         # The first sample is the action whose likelihood moves; all N form its baseline.
         log_prob = policy.log_prob(actions[:, :, :1])[..., 0]
         losses = -(advantage * log_prob).mean(dim=1)
-        self.actor_optimizer.zero_grad()
-        losses.sum().backward(inputs=self.actor.all())
-        self.actor_optimizer.step()
+        self.actor_optimizer.descend(losses, inputs=self.actor.all())
         return losses.detach(), policy

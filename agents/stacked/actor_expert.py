@@ -11,7 +11,8 @@ agents/actor_expert_plus.py are the single run's, and read the same).
 
 Every random draw of a member (the component, the Gaussian noise, a uniform share of the samples)
 comes from its own torch generator, in the shapes and order its single run draws them. The Expert
-is the free late-fusion network; the PICNN Expert is not stacked (``unstackable``).
+is either network of the single run: the free late-fusion Q or the input-concave PICNN (its
+non-negative weights clipped after every Expert step).
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ from agents.ascent import ascend_q
 from agents.box import uniform_in_box
 from agents.cem import top_by_value
 from agents.mixture import GaussianMixture
+from agents.picnn_network import PICNNHead
 from agents.replay import Batch
 from agents.stacked import networks
 from agents.stacked.adam import StackedAdam
@@ -42,22 +44,16 @@ class StackedActorExpert(StackedAgent):
     policy_stacks = ("net",)
     trained_stacks = ("net", "target", "actor_optimizer", "expert_optimizer")
 
-    @staticmethod
-    def unstackable(params) -> str | None:
-        """Why runs of these parameters cannot be stacked, or None."""
-        return "the PICNN Expert" if params.expert == "picnn" else None
-
     def __init__(self, members: Sequence[ActorExpert], generators: Sequence[torch.Generator]):
         self.members, self.generators = list(members), list(generators)
         first = self.members[0]
-        if (reason := self.unstackable(first.params)) is not None:
-            raise ValueError(f"the group engine does not stack {first.key} with {reason}")
         self.params = first.params
         self.low, self.high = first.low, first.high
         self.action_dim = first.action_dim
         self.num_elites = first.num_elites
         self.head = first.net.actor   # reads the mixture from its output layer, for any batch shape
         self.shared = first.net.shared
+        self.picnn = first.net.expert if isinstance(first.net.expert, PICNNHead) else None
         self.net = StackedParameters([m.net for m in self.members])
         self.target = StackedParameters([m.target for m in self.members], requires_grad=False)
         self.actor_params = [self.net[n] for n in named_in_order(first.net, first.net.actor_parameters())]
@@ -90,9 +86,11 @@ class StackedActorExpert(StackedAgent):
         """The mean of each state's heaviest component, [S, B, D]."""
         return networks.greedy(self.head, networks.mixture_outputs(p, "actor", self.actor_features(p, obs)))
 
-    def q_of_actions(self, p: StackedParameters, features: torch.Tensor
+    def q_of_actions(self, p: StackedParameters, obs: torch.Tensor, features: torch.Tensor
                      ) -> Callable[[torch.Tensor], torch.Tensor]:
-        """Q at states with Expert features [S, B, F] as a function of the actions."""
+        """Q at states [S, B, obs_dim] with Expert features [S, B, F] as a function of the actions."""
+        if self.picnn is not None:  # the PICNN also feeds the raw state to its convex path
+            return networks.picnn_q(p, "expert", obs, features, self.picnn)
         return networks.late_fusion_q(p, "expert", features, self.action_dim)
 
     # -- random draws, each member's from its own generator ----------------------------------------
@@ -137,11 +135,11 @@ class StackedActorExpert(StackedAgent):
     def update_expert(self, batch: Batch, noted: dict[str, torch.Tensor]) -> torch.Tensor:
         next_values = next_values_whole_batch(batch, self.target_value)
         target = batch.rewards + self.params.gamma * batch.not_done * next_values
-        q = self.q_of_actions(self.net, self.expert_features(self.net, batch.obs))(batch.actions)
+        q = self.q_of_actions(self.net, batch.obs, self.expert_features(self.net, batch.obs))(batch.actions)
         losses = (q - target).pow(2).mean(dim=1)   # each member's own mean squared error
-        self.expert_optimizer.zero_grad()
-        losses.sum().backward()
-        self.expert_optimizer.step()
+        self.expert_optimizer.descend(losses)
+        if self.picnn is not None:
+            networks.project_picnn(self.net, "expert")
         noted["q_mean"] = member_means(q)
         return losses.detach()
 
@@ -153,13 +151,11 @@ class StackedActorExpert(StackedAgent):
         with torch.no_grad():
             samples = self.add_uniform_samples(self.sample(policy, self.params.num_samples))
             expert_features = self.expert_features(self.net, obs, features)
-            q_of = self.q_of_actions(self.net, expert_features)
+            q_of = self.q_of_actions(self.net, obs, expert_features)
             elites = self.empirical_distribution(q_of, samples)
         log_likelihood = floored(policy.log_prob(elites), self.params.likelihood_floor)
         losses = -log_likelihood.mean(dim=(1, 2))
-        self.actor_optimizer.zero_grad()
-        losses.sum().backward(inputs=self.actor_params)
-        self.actor_optimizer.step()
+        self.actor_optimizer.descend(losses, inputs=self.actor_params)
         if noted is not None:   # scored as ranked: the Actor's step moved neither the features nor Q
             with torch.no_grad():
                 noted.update(sample_q=member_means(q_of(samples)), elite_q=member_means(q_of(elites)),
@@ -177,10 +173,11 @@ class StackedActorExpert(StackedAgent):
             next_action = self.greedy(self.net, next_obs)
         if self.params.ascent_for_target:
             with torch.no_grad():
-                online = self.q_of_actions(self.net, self.expert_features(self.net, next_obs))
+                online = self.q_of_actions(self.net, next_obs, self.expert_features(self.net, next_obs))
             next_action = self.ascend(online, next_action)
         with torch.no_grad():
-            return self.q_of_actions(self.target, self.expert_features(self.target, next_obs))(next_action)
+            target_q = self.q_of_actions(self.target, next_obs, self.expert_features(self.target, next_obs))
+            return target_q(next_action)
 
     def ascend(self, q_of: Callable[[torch.Tensor], torch.Tensor], actions: torch.Tensor) -> torch.Tensor:
         """Gradient ascent on ``q_of`` in the box; each action stops on its own, so a member's

@@ -54,6 +54,13 @@ class StackedAdam:
         for p in self.params:
             p.grad = None
 
+    def descend(self, losses: torch.Tensor, inputs: Sequence[torch.Tensor] | None = None) -> None:
+        """One step down the members' losses [S], summed (each member's gradient is its own loss's);
+        ``inputs``: the stacked tensors to differentiate, when the losses reach others too."""
+        self.zero_grad()
+        losses.sum().backward(inputs=inputs)
+        self.step()
+
     @torch.no_grad()
     def step(self) -> None:
         self.step_count += 1

@@ -93,16 +93,12 @@ class StackedDDPG(StackedAgent):
             target = batch.rewards + self.gamma * batch.not_done * next_values
         q = self.q(self.net, self.features(self.net, batch.obs), batch.actions)
         losses = (q - target).pow(2).mean(dim=1)  # each member's own mean squared error
-        self.critic_optimizer.zero_grad()
-        losses.sum().backward()
-        self.critic_optimizer.step()
+        self.critic_optimizer.descend(losses)
         return losses.detach(), q.detach().mean(dim=1)
 
     def update_actor(self, obs: torch.Tensor) -> torch.Tensor:
         features = self.features(self.net, obs)
         # Detached features in Q: the shared layer learns from the actor only through mu(s).
         losses = -self.q(self.net, features.detach(), self.policy(self.net, features)).mean(dim=1)
-        self.actor_optimizer.zero_grad()
-        losses.sum().backward(inputs=self.actor_params)
-        self.actor_optimizer.step()
+        self.actor_optimizer.descend(losses, inputs=self.actor_params)
         return losses.detach()

@@ -10,6 +10,8 @@ import torch
 from torch.nn import functional as F
 
 from agents.mixture import GaussianMixture, MixturePolicyHead
+from agents.picnn_network import PICNNHead, negative_entropy
+from agents.replay import Batch
 from agents.stacked.parameters import StackedParameters, linear
 
 
@@ -38,6 +40,48 @@ def late_fusion_q(p: StackedParameters, prefix: str, features: torch.Tensor, act
     return q
 
 
+def picnn_q(p: StackedParameters, prefix: str, obs: torch.Tensor, features: torch.Tensor,
+            head: PICNNHead) -> Callable[[torch.Tensor], torch.Tensor]:
+    """A ``PICNNHead`` at states [S, B, obs_dim] with features [S, B, F], as a function of actions
+    [S, B, D] or [S, B, N, D], giving [S, B] or [S, B, N]: -(f(s, a) + the negative entropy of a's
+    place in the box); ``head``: any member's head, for the box."""
+    convex = picnn_convex_part(p, prefix, obs, features)
+    return lambda actions: -(convex(actions) + negative_entropy(head.to_unit(actions)))
+
+
+def picnn_convex_part(p: StackedParameters, prefix: str, obs: torch.Tensor, features: torch.Tensor
+                      ) -> Callable[[torch.Tensor], torch.Tensor]:
+    """``PICNNHead.convex_part`` f(s, a) at states [S, B, obs_dim] with features [S, B, F], as a
+    function of the actions; each layer's state terms are computed once and broadcast over the N
+    actions of a state."""
+    def layer(name: str, x: torch.Tensor) -> torch.Tensor:
+        return linear(x, p, f"{prefix}.{name}")
+
+    u2 = layer("u2", features)
+    y0_gate, u0 = layer("y0_gate", obs), layer("u0", obs)
+    z1_gate, y1_gate = F.relu(layer("z1_gate", features)), layer("y1_gate", features)
+    u1 = layer("u1", features)
+    z2_gate, y2_gate, u2_out = F.relu(layer("z2_gate", u2)), layer("y2_gate", u2), layer("u2_out", u2)
+
+    def convex(actions: torch.Tensor) -> torch.Tensor:
+        def per_action(t: torch.Tensor) -> torch.Tensor:
+            return t.unsqueeze(-2) if actions.dim() == obs.dim() + 1 else t
+        z1 = F.relu(layer("y0", actions * per_action(y0_gate)) + per_action(u0))
+        z2 = F.relu(layer("z1", z1 * per_action(z1_gate)) + layer("y1", actions * per_action(y1_gate))
+                    + per_action(u1))
+        f = (layer("z2", z2 * per_action(z2_gate)) + layer("y2", actions * per_action(y2_gate))
+             + per_action(u2_out))
+        return f.squeeze(-1)
+    return convex
+
+
+def project_picnn(p: StackedParameters, prefix: str) -> None:
+    """``PICNNHead.project`` for every member: the weights that must stay non-negative clipped to 0."""
+    with torch.no_grad():
+        for name in ("z1", "z2"):
+            p[f"{prefix}.{name}.weight"].clamp_(min=0.0)
+
+
 def mixture_outputs(p: StackedParameters, prefix: str, features: torch.Tensor) -> torch.Tensor:
     """A ``MixturePolicyHead``'s hidden and output layers: the tanh outputs [S, B, 2KD + K]."""
     return torch.tanh(linear(F.relu(linear(features, p, prefix + ".fc")), p, prefix + ".out"))
@@ -56,6 +100,22 @@ def member_draws(draw: Callable[..., torch.Tensor], generators: Sequence[torch.G
     """``draw(shape, generator=g)`` (``torch.rand``, ``torch.randn``) for every member from its own
     generator, stacked: [S, *shape]."""
     return torch.stack([draw(shape, generator=g) for g in generators])
+
+
+def bootstrapped_values(batch: Batch, generators: Sequence[torch.Generator], discarded: torch.Generator,
+                        value_of: Callable[[torch.Tensor, Sequence[torch.Generator]], torch.Tensor]
+                        ) -> torch.Tensor:
+    """``value_of(next states, generators)`` [S, B] where a transition bootstraps, else 0, for a
+    value that draws random numbers (a search for the maximising action). It is computed for every
+    member's whole batch whenever one of its transitions bootstraps, and not at all when none of
+    any member's does; a member none of whose transitions bootstrap draws from ``discarded``
+    instead of its own generator, so what each member draws depends on its own batch alone."""
+    live = batch.not_done > 0
+    searching = live.any(dim=1).tolist()
+    if not any(searching):
+        return torch.zeros_like(batch.rewards)
+    values = value_of(batch.next_obs, [g if s else discarded for g, s in zip(generators, searching)])
+    return torch.where(live, values, torch.zeros_like(values))
 
 
 def sample(policy: GaussianMixture, n: int, generators: Sequence[torch.Generator]) -> torch.Tensor:

@@ -79,16 +79,21 @@ class StackedParameters:
 
 
 def linear(x: torch.Tensor, parameters: StackedParameters, layer: str) -> torch.Tensor:
-    """The layer named ``layer`` for every member: x [S, B, in] -> [S, B, out]."""
-    weight, bias = parameters[layer + ".weight"], parameters[layer + ".bias"]
+    """The layer named ``layer`` for every member: x [S, ..., in] -> [S, ..., out] (a layer made
+    without a bias, as the PICNN's, adds none)."""
+    weight, bias = parameters[layer + ".weight"], parameters.tensors.get(layer + ".bias")
     outputs = parameters.outputs[layer + ".weight"]
+    rows = x if x.dim() == 3 else x.reshape(x.shape[0], -1, x.shape[-1])
     if outputs == 1:
         # One output column (a value head): products and a sum along each row, forward and
         # backward faster than a batched product of one column from 10 rows up (5 to 7 times at
         # the 960 rows of a ranking of sampled actions), and a row's bits are its own.
-        return (x * weight.transpose(1, 2)).sum(-1, keepdim=True) + bias
-    y = torch.baddbmm(bias, x, weight)
-    return y if y.shape[-1] == outputs else y[..., :outputs]
+        y = (rows * weight.transpose(1, 2)).sum(-1, keepdim=True)
+        y = y if bias is None else y + bias
+    else:
+        y = torch.bmm(rows, weight) if bias is None else torch.baddbmm(bias, rows, weight)
+        y = y if y.shape[-1] == outputs else y[..., :outputs]
+    return y if x.dim() == 3 else y.reshape(*x.shape[:-1], outputs)
 
 
 def named_in_order(module: nn.Module, parameters: Iterable[nn.Parameter]) -> list[str]:

@@ -14,19 +14,25 @@ def _classes() -> dict:
     from agents.stacked.actor_critic import StackedActorCritic
     from agents.stacked.actor_expert import StackedActorExpert, StackedActorExpertPlus
     from agents.stacked.ddpg import StackedDDPG
+    from agents.stacked.greedy_actor_critic import StackedGreedyActorCritic
+    from agents.stacked.naf import StackedNAF
+    from agents.stacked.optimal_q import StackedOptimalQ
+    from agents.stacked.picnn import StackedPICNN
+    from agents.stacked.qt_opt import StackedQTOpt
     from agents.stacked.soft_actor_critic import StackedSoftActorCritic
     from agents.stacked.sql import StackedSoftQLearning
+    from agents.stacked.wire_fitting import StackedWireFitting
     return {"ac": StackedActorCritic, "ae": StackedActorExpert, "ae_plus": StackedActorExpertPlus,
-            "ddpg": StackedDDPG, "sac": StackedSoftActorCritic, "sql": StackedSoftQLearning}
+            "ddpg": StackedDDPG, "greedy_ac": StackedGreedyActorCritic, "naf": StackedNAF,
+            "optimal_q": StackedOptimalQ, "picnn": StackedPICNN, "qt_opt": StackedQTOpt,
+            "sac": StackedSoftActorCritic, "sql": StackedSoftQLearning, "wire_fitting": StackedWireFitting}
 
 
-def unstackable(agent_key: str, params) -> str | None:
-    """Why the group engine cannot train runs of this agent with these parameters, or None."""
-    stacked_class = _classes().get(agent_key)
-    if stacked_class is None:
+def unstackable(agent_key: str) -> str | None:
+    """Why the group engine cannot train runs of this agent, or None."""
+    if agent_key not in _classes():
         return f"the group engine does not train {agent_key!r} yet (it trains {', '.join(_classes())})"
-    reason = getattr(stacked_class, "unstackable", lambda params: None)(params)
-    return None if reason is None else f"the group engine does not train {agent_key!r} with {reason}"
+    return None
 
 
 def per_member_params(agent_key: str) -> tuple[str, ...]:

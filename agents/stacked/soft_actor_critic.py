@@ -103,9 +103,7 @@ class StackedSoftActorCritic(StackedAgent):
         q_of_policy = self.q_value(batch.obs, action)
 
         policy_losses = (log_prob - q_of_policy).mean(dim=1)
-        self.policy_optimizer.zero_grad()
-        policy_losses.sum().backward(inputs=self.policy.all())
-        self.policy_optimizer.step()
+        self.policy_optimizer.descend(policy_losses, inputs=self.policy.all())
 
         # Both value targets come from the same sample, taken before the policy step.
         with torch.no_grad():
@@ -115,9 +113,7 @@ class StackedSoftActorCritic(StackedAgent):
         q = self.q_value(batch.obs, batch.actions)
         q_losses = 0.5 * (q - q_target).pow(2).mean(dim=1)
         v_losses = 0.5 * (self.value(self.v, batch.obs) - v_target).pow(2).mean(dim=1)
-        self.value_optimizer.zero_grad()
-        (q_losses + v_losses).sum().backward()
-        self.value_optimizer.step()
+        self.value_optimizer.descend(q_losses + v_losses)
 
         foreach_lerp_(self.v_target.all(), self.v.all(), p.tau)
         noted = {}

@@ -103,9 +103,7 @@ class StackedSoftQLearning(StackedAgent):
             target = p.reward_scale * batch.rewards + p.gamma * batch.not_done * next_v
         q = self.q_value(self.q_net, batch.obs, batch.actions)
         losses = 0.5 * (q - target).pow(2).mean(dim=1)   # each member's own mean squared error, halved
-        self.q_optimizer.zero_grad()
-        losses.sum().backward()
-        self.q_optimizer.step()
+        self.q_optimizer.descend(losses)
         return losses.detach(), q.detach()
 
     def update_sampler(self, obs: torch.Tensor) -> torch.Tensor:
@@ -119,9 +117,7 @@ class StackedSoftQLearning(StackedAgent):
         direction = stein_direction(self.log_density_gradient(obs, fixed), fixed, updated)
         # The sampler's gradient is -phi at each updated particle: descend -sum y_i . phi(y_i).
         losses = -(updated * direction).sum(-1).mean(dim=(1, 2))
-        self.sampler_optimizer.zero_grad()
-        losses.sum().backward(inputs=self.sampler.all())
-        self.sampler_optimizer.step()
+        self.sampler_optimizer.descend(losses, inputs=self.sampler.all())
         return losses.detach()
 
     def log_density_gradient(self, obs: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
