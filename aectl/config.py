@@ -47,8 +47,12 @@ PROTOCOL_DEFAULTS = {"train_steps": 10_000, "eval_every": 100, "eval_episodes": 
 # that does not use them has the id it would have without them. diagnostics_every: record the
 # agent's training diagnostics every N steps (docs/reports.md#training-diagnostics-and-tensorboard).
 # group_width: train with the group engine at this width (aectl/group_runner.py), whose numbers
-# depend on the width; runs of one kind then share a group.
+# depend on the width; runs of one kind then share a group. A configuration built directly trains
+# alone unless it names one; `aectl sweep create` gives every configuration GROUP_WIDTH.
 OPTIONAL_PROTOCOL = ("diagnostics_every", "group_width")
+# The width every group computes (padded with idle members), a constant of the build: batched
+# products round a member's numbers the same at any position only at one width.
+GROUP_WIDTH = 8
 
 
 # The largest value of each protocol setting: beyond these a run cannot end in any useful time, or

@@ -35,7 +35,7 @@ from typing import Any, Callable, Sequence
 import numpy as np
 import torch
 
-from aectl.config import RunConfig
+from aectl.config import GROUP_WIDTH, RunConfig
 from aectl.evaluator import EvaluationStopped
 from aectl.group_evaluation import evaluate_together, evaluated_together
 from aectl.run_result import Diverged, RunResult
@@ -44,10 +44,6 @@ from aectl.stopwatch import Stopwatch
 from agents.replay import Batch
 from agents.stacked import stacked_agent
 from agents.stacked.registry import per_member_params
-
-# The number of members every group computes (padded with idle ones). A constant of the build:
-# batched products round a member's numbers the same at any position only at one width.
-GROUP_WIDTH = 8
 
 Member = tuple[Sequence[RunConfig], int]   # a run's configurations (the first trains) and seed
 

@@ -30,7 +30,7 @@ from sqlalchemy import func, insert, select, update
 from sqlalchemy.engine import Engine
 
 from aectl import queue
-from aectl.config import DEFAULT_RUNS, USER_ERRORS, ConfigError, RunConfig, protocol_setting
+from aectl.config import DEFAULT_RUNS, GROUP_WIDTH, USER_ERRORS, ConfigError, RunConfig, protocol_setting
 from aectl.db import Config, Job, Result, Sweep, SweepMember, db_now, init_schema
 from agents.params import ParamError, param_fields, parse_params
 from agents.registry import get_agent
@@ -351,8 +351,10 @@ def plan_sweep(spec: SweepSpec, *, runs: int | None = None, train_steps: int | N
     ``grid_stride`` keeps every k-th value of each swept list (see ``coarsen``);
     ``diagnostics_every`` has every run record its training diagnostics every that many steps
     (new configurations too: they record what the others do not, and train bit for bit the same);
-    ``group_width`` has every configuration the group engine can train use it, in groups of that
-    width (new configurations: a run's numbers depend on the engine), and leaves the others alone.
+    ``group_width`` is the width of the groups every run trains in (None: ``GROUP_WIDTH``, the
+    build's; 0: every run alone, with aectl/runner.py), a part of each configuration (a run's
+    numbers depend on the engine); an experiment whose protocol names its own keeps it unless
+    ``group_width`` is given.
     A sweep of more than ``job_limit`` jobs (None: no limit) is refused before it is expanded: a
     grid of 10^9 settings would otherwise fill the memory long before it reached a database.
     ``progress(done, total)`` is called after each configuration is built (a large sweep takes a while).
@@ -361,7 +363,11 @@ def plan_sweep(spec: SweepSpec, *, runs: int | None = None, train_steps: int | N
     train_steps = _positive_int(train_steps, "--train-steps")
     grid_stride = _positive_int(grid_stride, "--grid-stride")
     diagnostics_every = _positive_int(diagnostics_every, "--diagnostics-every")
-    group_width = _positive_int(group_width, "--group-width")
+    if group_width is not None and (isinstance(group_width, bool) or not isinstance(group_width, int)
+                                    or group_width < 0):
+        raise SweepError(f"--group-width: must be 0 (every run alone) or a positive integer, "
+                         f"got {group_width!r}")
+    width = GROUP_WIDTH if group_width is None else group_width
     if name is not None and not NAME_PATTERN.match(name):
         raise SweepError(f"--name: must be letters, digits and . _ + -, got {name!r}")
     if job_limit is not None:
@@ -381,8 +387,8 @@ def plan_sweep(spec: SweepSpec, *, runs: int | None = None, train_steps: int | N
             protocol["train_steps"] = train_steps
         if diagnostics_every is not None:
             protocol["diagnostics_every"] = diagnostics_every
-        if group_width is not None and unstackable(experiment.agent) is None:
-            protocol["group_width"] = group_width
+        if group_width is not None or "group_width" not in protocol:
+            protocol["group_width"] = width if unstackable(experiment.agent) is None else 0
         seeds = _seeds(spec, experiment, runs)
         for env_kwargs in expand_grid(coarsen(experiment.env_kwargs, grid_stride)):
             for params in expand_grid(coarsen(experiment.params, grid_stride)):
@@ -402,9 +408,10 @@ def plan_sweep(spec: SweepSpec, *, runs: int | None = None, train_steps: int | N
                 if key not in members or members[key].runs < seeds:
                     members[key] = member
     # A stride of 1 is the grid as defined: it is not a scale, and must not make a second sweep.
+    # Runs trained alone record no group width, as every sweep before the group engine.
     scale = {key: value for key, value in (("runs", runs), ("train_steps", train_steps),
                                            ("diagnostics_every", diagnostics_every),
-                                           ("group_width", group_width),
+                                           ("group_width", width),
                                            ("grid_stride", grid_stride if grid_stride != 1 else None))
              if value}
     return SweepPlan(name or spec.name, spec, scale, tuple(members.values()))

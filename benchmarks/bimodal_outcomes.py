@@ -1,7 +1,7 @@
 """Where Bimodal runs end and how fast they get there, per variant, from an aectl database.
 
     python benchmarks/bimodal_outcomes.py --db sqlite:///after.db [--sweep table-a1-settings]
-        [--format md|csv] [--runs-csv runs.csv] [--seeds N]
+        [--format md|csv] [--runs-csv runs.csv] [--seeds N] [--best]
 
 Per variant (label): the fraction of runs whose final evaluation is at the global peak (>= 1.4;
 the peak is 1.5), at the local peak (0.9 <= final < 1.4; the peak is 1.0) or elsewhere (diverged
@@ -9,7 +9,9 @@ runs count there and are also counted apart); the run-averaged evaluation at ste
 the thesis' selection score (the mean over runs of each run's mean evaluation, a diverged run
 scoring -inf, aectl/reports/selection.py) with its standard error; and the first step at which the
 run-averaged curve reaches 1.3 ("-" if it never does). ``--runs-csv`` writes one row per run.
-Everything is read through aectl.api, read-only.
+A sweep of one setting per variant (Table A.1's) is read whole; ``--best`` reads a sweep of grids
+at each variant's best setting, as `aectl best-params` chooses it. Everything is read through
+aectl.api, read-only.
 """
 
 from __future__ import annotations
@@ -102,10 +104,17 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--runs-csv", default=None, help="also write one row per run to this file")
     parser.add_argument("--seeds", type=int, default=None,
                         help="only seeds 0 .. SEEDS-1 (to compare databases on the same seeds)")
+    parser.add_argument("--best", action="store_true",
+                        help="only each variant's best setting (aectl best-params' choice)")
     args = parser.parse_args(argv)
     try:
         runs = api.runs(args.db, sweep=args.sweep, env="Bimodal")
         curves = api.curves(args.db, sweep=args.sweep, env="Bimodal")
+        if args.best:
+            best = set(api.best_settings(args.db, sweep=args.sweep, env="Bimodal")[["label", "config_id"]]
+                       .itertuples(index=False, name=None))
+            runs = runs[[key in best for key in zip(runs["label"], runs["config_id"])]]
+            curves = curves[curves["job_id"].isin(runs["job_id"])]
     except (api.ReportError, DatabaseError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2

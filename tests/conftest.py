@@ -67,11 +67,14 @@ def cli():
 @pytest.fixture
 def fake_runs(monkeypatch):
     """``fake_runs(fn)``: the worker's runs become ``fn(config, seed, **options)``, one call per job
-    (the worker hands a job and its evaluation variants to aectl.runner.run_together at once)."""
+    (the worker hands a job and its evaluation variants to aectl.runner.run_together at once). A
+    fake has no stacked form, so the worker claims one run at a time, whatever the group width."""
     import aectl.runner
+    import aectl.worker
 
     def install(fn):
         monkeypatch.setattr(aectl.runner, "run_together",
                             lambda configs, seed, **options: [fn(config, seed, **options)
                                                               for config in configs])
+        monkeypatch.setattr(aectl.worker, "claim_group", lambda engine, first, *args, **kwargs: [first])
     return install

@@ -163,7 +163,7 @@ def test_a_bad_diagnostics_interval_is_one_clear_error(value):
 def test_sweep_create_option_makes_configs_that_record_and_says_so_in_the_scale(tmp_path):
     plan = sweeps.plan_sweep(sweeps.load_sweep("bimodal-ae"), runs=1, grid_stride=3, diagnostics_every=25)
     plain = sweeps.plan_sweep(sweeps.load_sweep("bimodal-ae"), runs=1, grid_stride=3)
-    assert plan.scale == {"runs": 1, "grid_stride": 3, "diagnostics_every": 25}
+    assert plan.scale == {"runs": 1, "grid_stride": 3, "diagnostics_every": 25, "group_width": 8}
     assert all(member.config.protocol["diagnostics_every"] == 25 for member in plan.members)
     assert {m.config_id for m in plan.members}.isdisjoint({m.config_id for m in plain.members})
     with pytest.raises(sweeps.SweepError, match="--diagnostics-every: must be a positive integer"):

@@ -130,22 +130,27 @@ def test_a_figure_finds_its_series_in_any_sweep_holding_their_configs(url):
     assert set(_means(drawn.figure)) == {"Actor-Expert"} and "train_steps=40" in drawn.scale
 
 
-def test_a_sweep_of_the_group_engine_serves_the_figures_at_its_width(url):
+@pytest.mark.parametrize("width, shown", [(None, ""), (4, "group_width=4"), (0, "")])
+def test_a_sweep_serves_the_figures_at_its_own_group_width(url, width, shown):
+    # None: the default width, stored in the scale and not printed; 0: runs alone, as a sweep made
+    # before groups were the default (its scale names no width).
     db = SyntheticDB(url)
-    plant(db, "bimodal-eval-action", "grouped", scale={**SMALL, "group_width": 8})
+    plant(db, "bimodal-eval-action", "grouped", scale={**SMALL, "group_width": width})
     db.engine.dispose()
     drawn = _draw(url, "9.2")
-    assert drawn.missing == [] and "group_width=8" in drawn.scale
-    assert set(_means(drawn.figure)) == set(EVAL_ACTION)
+    assert drawn.missing == [] and set(_means(drawn.figure)) == set(EVAL_ACTION)
+    assert ("group_width" in drawn.scale) == bool(shown) and shown in drawn.scale
+    assert ("group_width" in drawn.gaps.scale) == (width != 0)
 
     # A figure lacking series asks for them at the width of those it found.
     half = url.replace("figures.db", "half.db")
     db = SyntheticDB(half)
-    plant(db, "bimodal-eval-action", "grouped", scale={**SMALL, "group_width": 8}, labels=EVAL_ACTION[:2])
+    plant(db, "bimodal-eval-action", "grouped", scale={**SMALL, "group_width": width}, labels=EVAL_ACTION[:2])
     db.engine.dispose()
     with pytest.raises(ReportError) as refused:
         _draw(half, "9.2")
-    assert str(refused.value).endswith("--runs 2 --train-steps 35 --grid-stride 6 --group-width 8")
+    flag = "" if width is None else f" --group-width {width}"
+    assert str(refused.value).endswith(f"--runs 2 --train-steps 35 --grid-stride 6{flag}")
 
 
 def test_a_sweep_holding_more_settings_draws_only_the_series_own(url):

@@ -311,27 +311,44 @@ def test_a_stacked_layer_computes_a_members_outputs_alike_at_every_position(outp
     assert all(torch.equal(seen[0], y) for y in seen[1:])
 
 
-def test_group_width_on_a_sweep_groups_the_runs_the_engine_stacks_and_leaves_the_others_alone():
+def test_a_sweep_trains_in_groups_by_default_and_alone_at_group_width_0():
     from aectl import sweeps
+    from aectl.config import RunConfig
 
     spec = sweeps.load_sweep("bimodal-chapter")
-    plan = sweeps.plan_sweep(spec, runs=1, grid_stride=3, group_width=8)
-    widths = {(m.config.agent, m.config.params.get("expert")): m.config.protocol.get("group_width")
-              for m in plan.members}
-    assert widths[("ae", "free")] == widths[("ae_plus", "free")] == widths[("ddpg", None)] == 8
-    assert widths[("sac", None)] == 8
-    assert widths[("ae", "picnn")] == widths[("picnn", None)] == widths[("optimal_q", None)] == 8
-    assert widths[("sql", None)] == widths[("qt_opt", None)] == widths[("naf", None)] == 8
-    assert widths[("wire_fitting", None)] == 8
+    plan = sweeps.plan_sweep(spec, runs=1, grid_stride=3)
+    assert {m.config.protocol.get("group_width") for m in plan.members} == {8}
+    assert {m.config.agent for m in plan.members} >= {"ae", "ae_plus", "ddpg", "sac", "picnn", "optimal_q",
+                                                      "sql", "qt_opt", "naf", "wire_fitting", "ac"}
     assert plan.scale["group_width"] == 8
-    plain = sweeps.plan_sweep(spec, runs=1, grid_stride=3)
+    assert sweeps.plan_sweep(spec, runs=1, grid_stride=3, group_width=8).configs.keys() == plan.configs.keys()
+    # Width 0: every run alone, with the ids a configuration built without a width has, and no
+    # width in the sweep's scale, as every sweep made before groups were the default.
+    alone = sweeps.plan_sweep(spec, runs=1, grid_stride=3, group_width=0)
+    assert all("group_width" not in m.config.protocol for m in alone.members)
+    assert "group_width" not in alone.scale
+    member = alone.members[0]
+    assert member.config_id == RunConfig.build(member.config.agent, member.config.env, member.config.params,
+                                               member.config.env_kwargs, member.config.protocol).config_id
+    assert not set(alone.configs) & set(plan.configs)
+    wider = sweeps.plan_sweep(spec, runs=1, grid_stride=3, group_width=16)
+    assert {m.config.protocol["group_width"] for m in wider.members} == {16}
+    for bad in (-1, True, 2.5):
+        with pytest.raises(sweeps.SweepError, match="--group-width: must be 0 .every run alone. or a"):
+            sweeps.plan_sweep(spec, group_width=bad)
 
-    def free_ae(members):
-        return {m.config_id for m in members
-                if m.config.agent == "ae" and m.config.params["expert"] == "free"}
-    assert free_ae(plain.members) and not free_ae(plain.members) & free_ae(plan.members)
-    with pytest.raises(sweeps.SweepError, match="--group-width: must be a positive integer"):
-        sweeps.plan_sweep(spec, group_width=0)
+
+def test_an_experiments_own_group_width_stands_unless_the_sweep_is_given_one(tmp_path):
+    from aectl import sweeps
+
+    path = tmp_path / "own.toml"
+    path.write_text(GROUPED_SWEEP.replace("group_width = 8", "group_width = 0", 1))
+    spec = sweeps.load_sweep(str(path))
+    widths = {m.config.agent: m.config.protocol.get("group_width") for m in sweeps.plan_sweep(spec).members}
+    assert widths == {"ddpg": None, "sac": 8}
+    widths = {m.config.agent: m.config.protocol.get("group_width")
+              for m in sweeps.plan_sweep(spec, group_width=4).members}
+    assert widths == {"ddpg": 4, "sac": 4}
 
 
 GROUPED_SWEEP = """

@@ -368,7 +368,9 @@ def test_writing_commands_under_a_held_lock_say_so_in_one_line(command, tmp_path
 # Eight jobs (2 x 2 settings, 2 runs) of 60 steps: the faults sweep, smaller and a little longer.
 OUTAGE = (BIMODAL.format(runs=2).replace("[1e-4, 1e-3, 1e-2]", "[1e-3, 1e-2]")
           .replace("[1e-3, 1e-2, 1e-1, 1.0]", "[1e-2, 1e-1]")
-          .replace("train_steps = 20", "train_steps = 60").replace("eval_every = 10", "eval_every = 20"))
+          .replace("train_steps = 20", "train_steps = 60").replace("eval_every = 10", "eval_every = 20")
+          # Each worker holds one run at a time, so both hold one when the server dies.
+          + "group_width = 0\n")
 
 
 @pytest.fixture

@@ -113,7 +113,7 @@ def test_scale_overrides_make_new_configs(tmp_path):
     assert {c.protocol["train_steps"] for c in scaled.configs.values()} == {40}
     assert {m.runs for m in scaled.members} == {3} and len(scaled.job_keys()) == 6
     assert not set(scaled.configs) & set(full.configs)
-    assert (scaled.name, scaled.scale) == ("quick", {"runs": 3, "train_steps": 40})
+    assert (scaled.name, scaled.scale) == ("quick", {"runs": 3, "train_steps": 40, "group_width": 8})
 
 
 def test_grid_stride_keeps_every_kth_value_of_each_swept_list():
@@ -123,11 +123,12 @@ def test_grid_stride_keeps_every_kth_value_of_each_swept_list():
     assert lrs == {(a, e) for a in (1e-5, 1e-4, 1e-3, 1e-2) for e in (1e-3, 1e-2, 1e-1, 1.0)}
     assert set(coarse.configs) < set(full.configs)                   # the same configs, fewer of them
     assert {c.params["num_samples"] for c in coarse.configs.values()} == {30}   # scalars untouched
-    assert coarse.scale == {"grid_stride": 2, "runs": 2} and len(coarse.job_keys()) == 16 * 2
+    assert coarse.scale == {"grid_stride": 2, "runs": 2, "group_width": 8}
+    assert len(coarse.job_keys()) == 16 * 2
     assert sweeps.coarsen({"a": [1, 2, 3, 4, 5], "b": 7, "c": [1]}, 3) == {"a": [1, 4], "b": 7, "c": [1]}
     # A stride of 1 is the grid as defined: same configs, and not a different scale.
     same = sweeps.plan_sweep(sweeps.load_sweep("bimodal-ae"), grid_stride=1)
-    assert set(same.configs) == set(full.configs) and same.scale == {}
+    assert set(same.configs) == set(full.configs) and same.scale == {"group_width": 8}
     with pytest.raises(SweepError, match="--grid-stride: must be a positive integer"):
         sweeps.plan_sweep(sweeps.load_sweep("bimodal-ae"), grid_stride=0)
 
@@ -229,8 +230,8 @@ def test_a_coarse_sweep_records_its_scale_and_shares_the_full_grids_jobs(sqlite_
                                  name="ae-coarse")
     full = sweeps.create_sweep(engine, sweeps.load_sweep("bimodal-ae"), runs=1, name="ae-full")
     assert (coarse.jobs, full.jobs, full.new_jobs) == (16, 49, 33)   # the 16 coarse jobs are the full grid's
-    assert sweeps.show_sweep(engine, "ae-coarse")["scale"] == {"grid_stride": 2, "runs": 1}
-    with pytest.raises(SweepError, match="already exists with scale grid_stride=2, runs=1"):
+    assert sweeps.show_sweep(engine, "ae-coarse")["scale"] == {"grid_stride": 2, "runs": 1, "group_width": 8}
+    with pytest.raises(SweepError, match="exists with scale grid_stride=2, group_width=8, runs=1, not"):
         sweeps.create_sweep(engine, sweeps.load_sweep("bimodal-ae"), runs=1, name="ae-coarse")
 
 

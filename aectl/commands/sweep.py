@@ -35,8 +35,8 @@ def create(
              "(new configs)")] = None,
     group_width: Annotated[Optional[int], typer.Option(
         "--group-width", metavar="W",
-        help="train every run the group engine can stack in groups of W (8: docs/queue.md#groups; "
-             "new configs); the other agents' runs train alone")] = None,
+        help="train the runs in stacked groups of W (default 8, the build's width: docs/queue.md#groups); "
+             "0 trains every run alone (other configs: a run's numbers depend on the engine)")] = None,
     dry_run: Annotated[bool, typer.Option(
         "--dry-run", help="show what would be created and what it would cost; write nothing")] = False,
     job_limit: Annotated[Optional[int], typer.Option(

@@ -22,6 +22,7 @@ from sqlalchemy import and_, select
 from sqlalchemy.engine import Engine
 from sqlalchemy.sql.expression import ColumnElement
 
+from aectl.config import GROUP_WIDTH
 from aectl.db import Config, DatabaseError, Evaluation, Job, Result, Sweep, SweepMember
 from aectl.queue import open_queue
 
@@ -96,7 +97,10 @@ class Study:
 
 
 def describe_scale(scale: dict) -> str:
-    return ", ".join(f"{k}={v}" for k, v in sorted(scale.items())) or "full scale"
+    """"full scale" or e.g. "runs=3, train_steps=100"; the build's group width, the engine every
+    sweep trains with by default, is not a scale and goes unsaid."""
+    shown = {k: v for k, v in scale.items() if not (k == "group_width" and v == GROUP_WIDTH)}
+    return ", ".join(f"{k}={v}" for k, v in sorted(shown.items())) or "full scale"
 
 
 def open_database(url: str | None) -> Engine:

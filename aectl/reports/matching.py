@@ -30,6 +30,7 @@ from typing import Iterable
 from sqlalchemy import func, select
 from sqlalchemy.engine import Engine
 
+from aectl.config import GROUP_WIDTH
 from aectl.db import Config, Sweep, SweepMember
 from aectl.reports.data import ReportError, json_object
 
@@ -118,13 +119,14 @@ def definitions(series, env: str) -> list[Definition]:
 @functools.lru_cache(maxsize=None)
 def planned_configs(definition: Definition, train_steps: int | None, grid_stride: int | None,
                     group_width: int | None = None) -> frozenset[str]:
-    """The config ids a definition's experiment plans at a sweep's scale."""
+    """The config ids a definition's experiment plans at a sweep's scale (a scale naming no group
+    width is a sweep of runs trained alone)."""
     from aectl.sweeps import plan_sweep
 
     spec = _preset(definition.preset)
     experiment = next(e for e in spec.experiments if e.env == definition.env and e.label == definition.label)
     plan = plan_sweep(dataclasses.replace(spec, experiments=(experiment,)), train_steps=train_steps,
-                      grid_stride=grid_stride, group_width=group_width)
+                      grid_stride=grid_stride, group_width=group_width or 0)
     return frozenset(member.config_id for member in plan.members)
 
 
@@ -232,7 +234,10 @@ def _included(spec_text: str | None) -> list[str]:
 def create_command(preset: str, scale: dict, taken: Iterable[str]) -> str:
     """The command that creates a preset's sweep at a scale, with a free name when its own is taken."""
     flags = "".join(f" --{key.replace('_', '-')} {scale[key]}"
-                    for key in ("runs", *IDENTITY_SCALE) if scale.get(key))
+                    for key in ("runs", "train_steps", "grid_stride") if scale.get(key))
+    width = scale.get("group_width", 0)
+    if width != GROUP_WIDTH:
+        flags += f" --group-width {width}"
     taken = set(taken)
     name = ""
     if preset in taken:
