@@ -20,8 +20,11 @@ gradient descent (SVGD).
         soft-update Q_target
     evaluate: one sampler output (stochastic)
 
-The log(1 - u^2) term (as in the SVGD sampler of the original soft Q-learning code) is the tanh
-squashing correction; it also keeps the particles off the box's faces.
+The log(1 - u^2) term (as in Haarnoja et al.'s SVGD sampler) is the tanh squashing correction; it
+also keeps the particles off the box's faces. The study's code applies it to the action in the box's
+units instead (docs/departures.md). ``sampler_init = "hidden"`` initialises the sampler's output
+layer as the study's code did, like a hidden layer, so each run's sampler starts at its own place in
+the box; "small" starts every run's at the centre.
 """
 
 from __future__ import annotations
@@ -38,7 +41,7 @@ from agents import fast
 from agents.base import Agent, obs_tensor
 from agents.box import center_and_half_range, from_box, squash_to_box, uniform_in_box
 from agents.fast.soft_q_gradient import log_density_gradient as fast_log_density_gradient
-from agents.networks import adam, descend, mlp, soft_update
+from agents.networks import MEAN_INITS, adam, descend, init_means, mlp, soft_update
 from agents.params import MOST_PER_STATE, AgentParams, ParamError, param
 from agents.registry import register
 from agents.replay import Batch
@@ -59,6 +62,12 @@ class SoftQParams(AgentParams):
                                 help="sampler outputs per state in the SVGD update")
     svgd_updated_fraction: float = param(0.5, positive=True, high=1.0,
                                          help="share of SVGD particles moved; the rest are held fixed")
+    # "hidden", the original's, by measurement too: at Table A.1's setting (policy 5e-5, Q 1e-1,
+    # reward scale 1000), 30 runs ended at the global / local peak / elsewhere in 0.73 / 0.27 / 0
+    # (score 0.967 +- 0.044), against 0.27 / 0.37 / 0.37 (0.531 +- 0.035) with "small".
+    sampler_init: str = param("hidden", choices=MEAN_INITS,
+                              help="the sampler's output layer: 'small' +-3e-3, or 'hidden' initialiser "
+                                   "(the original's)")
 
     def __post_init__(self):
         updated = int(self.svgd_particles * self.svgd_updated_fraction)
@@ -113,6 +122,9 @@ class SoftQLearning(Agent):
         self.q_net = mlp(self.obs_dim + self.action_dim, 1)
         self.q_target = copy.deepcopy(self.q_net).requires_grad_(False)
         self.sampler = mlp(self.obs_dim + self.action_dim, self.action_dim)
+        output = self.sampler[-1]
+        assert isinstance(output, torch.nn.Linear)
+        init_means(output, self.action_dim, params.sampler_init)
         self.q_optimizer = adam(self.q_net.parameters(), params.expert_lr)
         self.sampler_optimizer = adam(self.sampler.parameters(), params.actor_lr)
         self.center, self.half_range = center_and_half_range(self.low, self.high)

@@ -266,6 +266,28 @@ def test_sql_sampler_moves_toward_a_high_value_action(monkeypatch):
     assert 0.05 < samples.std().item() < 0.5   # spread like exp(Q): std 1/sqrt(40) = 0.16
 
 
+def test_sql_sampler_starts_small_or_like_a_hidden_layer():
+    """'hidden' (the original's, the default): the output bias spreads each seed's sampler outputs
+    over the box; 'small': the +-3e-3 output layer, every seed's outputs near the box's centre."""
+    assert SoftQLearning.Params().sampler_init == "hidden"
+    box = spaces.Box(-2, 2, shape=(1,))
+    centres, spreads = {}, {}
+    for init in ("hidden", "small"):
+        starts, widths = [], []
+        for seed in range(8):
+            torch.manual_seed(seed)
+            agent = build_agent(SoftQLearning, spaces.Box(-1, 1, shape=(1,)), box, sampler_init=init)
+            with torch.no_grad():
+                samples = agent.sample(torch.zeros(1, 1), 30)
+            starts.append(float(samples.mean()))
+            widths.append(float(samples.std()))
+        centres[init], spreads[init] = np.array(starts), np.array(widths)
+    assert np.abs(centres["small"]).max() < 0.05 and spreads["small"].max() < 0.05
+    assert np.abs(centres["hidden"]).max() > 0.5 and np.ptp(centres["hidden"]) > 1.0
+    with pytest.raises(ParamError, match="sampler_init"):
+        build_agent(SoftQLearning, spaces.Box(-1, 1, shape=(1,)), box, sampler_init="wide")
+
+
 # -- Optimal Q ---------------------------------------------------------------------------------------
 def test_optimal_q_grid_argmax_matches_brute_force():
     torch.manual_seed(0)
