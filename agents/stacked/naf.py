@@ -21,10 +21,9 @@ from agents.replay import Batch
 from agents.stacked import networks
 from agents.stacked.adam import StackedAdam
 from agents.stacked.base import StackedAgent
-from agents.stacked.networks import member_draws, member_means
+from agents.stacked.networks import member_draws
 from agents.stacked.parameters import StackedParameters, linear
 from agents.targets import next_values_whole_batch
-from agents.torch_internals import foreach_lerp_
 
 
 class StackedNAF(StackedAgent):
@@ -88,8 +87,5 @@ class StackedNAF(StackedAgent):
             target = batch.rewards + self.params.gamma * batch.not_done * next_values
         mu, v, lower = self.forward(self.net, batch.obs)
         q = v + advantage(batch.actions, mu, lower)
-        losses = (q - target).pow(2).mean(dim=1)   # each member's own mean squared error
-        self.optimizer.descend(losses)
-        foreach_lerp_(self.target.all(), self.net.all(), self.params.tau)
-        noted = {"q_loss": losses.detach(), "q_mean": member_means(q)} if record else {}
-        return losses.detach(), noted
+        return networks.q_regression_step(q, target, self.optimizer, self.net, self.target, self.params.tau,
+                                          record)

@@ -12,7 +12,9 @@ from torch.nn import functional as F
 from agents.mixture import GaussianMixture, MixturePolicyHead
 from agents.picnn_network import PICNNHead, negative_entropy
 from agents.replay import Batch
+from agents.stacked.adam import StackedAdam
 from agents.stacked.parameters import StackedParameters, linear
+from agents.torch_internals import foreach_lerp_
 
 
 def state_features(p: StackedParameters, prefix: str, obs: torch.Tensor) -> torch.Tensor:
@@ -134,3 +136,20 @@ def sample(policy: GaussianMixture, n: int, generators: Sequence[torch.Generator
 def member_means(values: torch.Tensor) -> torch.Tensor:
     """Each member's mean over all of its elements, in float64, as a diagnostic is recorded."""
     return values.detach().flatten(1).mean(dim=1, dtype=torch.float64)
+
+
+def q_regression_step(q: torch.Tensor, target: torch.Tensor, optimizer: StackedAdam,
+                      online: StackedParameters, target_net: StackedParameters, tau: float, record: bool,
+                      after_step: Callable[[], None] | None = None
+                      ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """The update of an agent that learns Q alone: one step of every member's squared error of
+    ``q`` [S, B] toward ``target`` (each member's own mean), ``after_step`` (a projection, say),
+    then the soft update of ``target_net``. Each member's loss [S] and, when ``record``, its
+    diagnostics (name -> [S])."""
+    losses = (q - target).pow(2).mean(dim=1)
+    optimizer.descend(losses)
+    if after_step is not None:
+        after_step()
+    foreach_lerp_(target_net.all(), online.all(), tau)
+    noted = {"q_loss": losses.detach(), "q_mean": member_means(q)} if record else {}
+    return losses.detach(), noted

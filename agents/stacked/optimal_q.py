@@ -24,10 +24,8 @@ from agents.replay import Batch
 from agents.stacked import networks
 from agents.stacked.adam import StackedAdam
 from agents.stacked.base import StackedAgent
-from agents.stacked.networks import member_means
 from agents.stacked.parameters import StackedParameters
 from agents.targets import next_values_whole_batch
-from agents.torch_internals import foreach_lerp_
 
 
 class StackedOptimalQ(StackedAgent):
@@ -90,8 +88,5 @@ class StackedOptimalQ(StackedAgent):
             next_values = next_values_whole_batch(batch, lambda s: self.grid_max(self.q_target, s)[0])
             target = batch.rewards + self.params.gamma * batch.not_done * next_values
         q = self.q_of_actions(self.q, batch.obs)(batch.actions)
-        losses = (q - target).pow(2).mean(dim=1)   # each member's own mean squared error
-        self.optimizer.descend(losses)
-        foreach_lerp_(self.q_target.all(), self.q.all(), self.params.tau)
-        noted = {"q_loss": losses.detach(), "q_mean": member_means(q)} if record else {}
-        return losses.detach(), noted
+        return networks.q_regression_step(q, target, self.optimizer, self.q, self.q_target, self.params.tau,
+                                          record)

@@ -25,9 +25,8 @@ from agents.replay import Batch
 from agents.stacked import networks
 from agents.stacked.adam import StackedAdam
 from agents.stacked.base import StackedAgent
-from agents.stacked.networks import member_draws, member_means
+from agents.stacked.networks import member_draws
 from agents.stacked.parameters import StackedParameters
-from agents.torch_internals import foreach_lerp_
 
 
 class StackedPICNN(StackedAgent):
@@ -87,12 +86,8 @@ class StackedPICNN(StackedAgent):
                                                        self.target_value)
             target = batch.rewards + self.params.gamma * next_values
         q = self.q_value(self.q, batch.obs, batch.actions)
-        losses = (q - target).pow(2).mean(dim=1)   # each member's own mean squared error
-        self.optimizer.descend(losses)
-        networks.project_picnn(self.q, "head")
-        foreach_lerp_(self.q_target.all(), self.q.all(), self.params.tau)
-        noted = {"q_loss": losses.detach(), "q_mean": member_means(q)} if record else {}
-        return losses.detach(), noted
+        return networks.q_regression_step(q, target, self.optimizer, self.q, self.q_target, self.params.tau,
+                                          record, after_step=lambda: networks.project_picnn(self.q, "head"))
 
     def target_value(self, next_obs: torch.Tensor, generators: Sequence[torch.Generator]) -> torch.Tensor:
         """Q_target(s', argmax of Q_target at s'), searched on the target network as the single run does."""

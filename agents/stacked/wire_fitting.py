@@ -17,12 +17,11 @@ from torch.nn import functional as F
 
 from agents.box import to_box
 from agents.replay import Batch
+from agents.stacked import networks
 from agents.stacked.adam import StackedAdam
 from agents.stacked.base import StackedAgent
-from agents.stacked.networks import member_means
 from agents.stacked.parameters import StackedParameters, linear
 from agents.targets import next_values_whole_batch
-from agents.torch_internals import foreach_lerp_
 from agents.wire_fitting import WireFitting, interpolate
 
 
@@ -84,8 +83,5 @@ class StackedWireFitting(StackedAgent):
             target = batch.rewards + self.params.gamma * batch.not_done * next_values
         smoothing = torch.sigmoid(self.net["smoothing_logits"])           # [S, 1, m]
         q = interpolate(*self.wires(self.net, batch.obs), smoothing, batch.actions)
-        losses = (q - target).pow(2).mean(dim=1)   # each member's own mean squared error
-        self.optimizer.descend(losses)
-        foreach_lerp_(self.target.all(), self.net.all(), self.params.tau)
-        noted = {"q_loss": losses.detach(), "q_mean": member_means(q)} if record else {}
-        return losses.detach(), noted
+        return networks.q_regression_step(q, target, self.optimizer, self.net, self.target, self.params.tau,
+                                          record)
