@@ -34,9 +34,9 @@ def evaluated_together(runs: Sequence[Run], stack) -> list[tuple[int, Evaluated]
 
 
 def evaluate_together(pairs: Sequence[tuple[int, Evaluated]], slots: Sequence[int], stack, width: int,
-                      t: int) -> None:
+                      steps: Sequence[int]) -> None:
     """Evaluate each configuration of ``pairs`` (run index into ``slots``, the runs' places in the
-    stack, and the configuration) at step ``t``, recording each one's result."""
+    stack, and into ``steps``, the runs' steps, and the configuration), recording each one's result."""
     members = [member for _, member in pairs]
     places = [slots[k] for k, _ in pairs]
     episodes = [cast(SeededEpisodes, member.evaluate.episodes) for member in members]
@@ -66,12 +66,12 @@ def evaluate_together(pairs: Sequence[tuple[int, Evaluated]], slots: Sequence[in
         return actions.reshape(len(members) * n, -1)
 
     returns = together.run(act, seeds).reshape(len(members), n)
-    for k, member in enumerate(members):
+    for k, (run_index, member) in enumerate(pairs):
         episodes[k].generators[:] = together.generators[k * n:(k + 1) * n]
         if non_finite[k] or not np.isfinite(returns[k]).all():
             member.result.diverged = True
             continue
-        member.result.eval_steps.append(t)
+        member.result.eval_steps.append(steps[run_index])
         member.result.eval_means.append(float(returns[k].mean()))
         member.result.eval_stds.append(float(returns[k].std()))
 

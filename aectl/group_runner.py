@@ -20,7 +20,9 @@ of aectl/runner.py, whose single-run products round differently; in distribution
 
 A member that diverges ends there, as in a single run, while the others go on; its slot keeps
 being computed and ignored. Checkpoints are per member and in a single run's format, so each
-member resumes into a later group of the same width.
+member resumes into any later group of the same width, beside runs at other steps: each member
+keeps its own step count (Adam's too), and a member whose buffer does not yet hold a batch sits
+out the update that the others take, its slices and generator put back as they were.
 """
 
 from __future__ import annotations
@@ -39,7 +41,7 @@ from aectl.config import GROUP_WIDTH, RunConfig
 from aectl.evaluator import EvaluationStopped
 from aectl.group_evaluation import evaluate_together, evaluated_together
 from aectl.run_result import Diverged, RunResult
-from aectl.runner import Checkpoint, Run, RunInterrupted, flushing_denormals, restored_or_fresh
+from aectl.runner import Checkpoint, Run, RunInterrupted, flushing_denormals, restored_run
 from aectl.stopwatch import Stopwatch
 from agents.replay import Batch
 from agents.stacked import stacked_agent
@@ -68,13 +70,15 @@ def kind_of_spec(spec: str) -> str | None:
 
 
 class GroupRun:
-    """Up to ``width`` runs of one kind between two steps, all at the same step."""
+    """Up to ``width`` runs of one kind between two steps, each at its own step."""
 
     def __init__(self, members: Sequence[Member], width: int | None = None,
                  states: Sequence[dict | None] | None = None,
                  on_progress: Callable[[int, int], None] | None = None):
         """``width``: the configurations' protocol ``group_width``, else GROUP_WIDTH; ``states``: a
-        checkpoint state per member, or None; ``on_progress(t, T)``: called after each step."""
+        checkpoint state per member, or None (a state that cannot be restored is logged and that
+        member starts from step 0, as a single run does); ``on_progress(t, T)``: called after each
+        step with the first member's step."""
         if not members:
             raise ValueError("a group holds at least one run")
         width = width or members[0][0][0].protocol.get("group_width", GROUP_WIDTH)
@@ -91,14 +95,10 @@ class GroupRun:
         self.generators: list[torch.Generator] = []
         try:
             for k, ((configs, seed), state) in enumerate(zip(members, states or [None] * len(members))):
-                run = Run(configs[0], seed, on_progress if k == 0 else None, variants=configs[1:])
+                run = restored_run(configs, seed, state, on_progress if k == 0 else None)
                 self.runs.append(run)
                 run.stopwatch = Stopwatch(share=len(members))  # charged its share of the group's time
-                if state is not None:
-                    run.load_state_dict(state)
                 self.generators.append(generator_at(torch.get_rng_state()))
-            if len({run.t for run in self.runs}) != 1:
-                raise ValueError("a group's runs must be at the same step (resume them together)")
         except Exception:
             self.close()  # a run may be half-restored; none is handed out
             raise
@@ -110,8 +110,10 @@ class GroupRun:
         self.live = [not run.finished for run in self.runs]
 
     @property
-    def t(self) -> int:
-        return self.runs[0].t
+    def steps(self) -> str:
+        """The members' steps, for messages: "step 35", or "steps 35, 0" in a mixed group."""
+        steps = [run.t for run in self.runs]
+        return f"step {steps[0]}" if len(set(steps)) == 1 else f"steps {', '.join(map(str, steps))}"
 
     @property
     def results(self) -> list[list[RunResult]]:
@@ -151,7 +153,7 @@ class GroupRun:
         runs = [self.runs[i] for i in due]
         together = evaluated_together(runs, self.stack)
         if together:
-            evaluate_together(together, due, self.stack, self.width, self.t)
+            evaluate_together(together, due, self.stack, self.width, [run.t for run in runs])
         for k, i in enumerate(due):
             alone = [m for m in runs[k].evaluations.live() if all(m is not n for _, n in together)]
             if alone:
@@ -160,18 +162,24 @@ class GroupRun:
                                                                       members=alone))
 
     def _update(self, learners: list[int]) -> None:
+        """One stacked update; the live members that do not learn yet (a run that started beside
+        resumed ones) come out of it as they went in."""
         size = self.protocol["batch_size"]
         batches = self._padded([self.runs[i].buffer.sample(size) for i in learners], learners)
         stacked_batch = Batch(*(torch.stack(field) for field in zip(*batches)))
-        t = self.t
-        record = self.runs[0].diagnostics_due(t)
-        with flushing_denormals():
-            losses, noted = self.stack.update(stacked_batch, record=record)
+        recorded = [i for i in learners if self.runs[i].diagnostics_due(self.runs[i].t)]
+        resting = [i for i, alive in enumerate(self.live) if alive and i not in learners]
+        streams = [(self.generators[i], self.generators[i].get_state()) for i in resting]
+        with flushing_denormals(), self.stack.unchanged(resting):
+            losses, noted = self.stack.update(stacked_batch, record=bool(recorded))
+        for generator, state in streams:
+            generator.set_state(state)
         for i in learners:
             if not math.isfinite(float(losses[i])):
                 self._diverge(i)
-            elif record:
-                self.runs[i].evaluations.noted(t, {name: float(value[i]) for name, value in noted.items()})
+            elif i in recorded:
+                self.runs[i].evaluations.noted(self.runs[i].t,
+                                               {name: float(value[i]) for name, value in noted.items()})
 
     def _padded(self, items: list, members: list[int]) -> list:
         """``items`` of ``members`` placed at their slots of the full width; every other slot gets the
@@ -211,13 +219,13 @@ class GroupRun:
             while any(self.live):
                 if should_stop and should_stop():
                     self.save(checkpoints)
-                    raise RunInterrupted(f"stopped at step {self.t}")
+                    raise RunInterrupted(f"stopped at {self.steps}")
                 self.step()
                 due = checkpoints and checkpoints[0] is not None and checkpoints[0].due()
                 if due and any(self.live):
                     self.save(checkpoints)
         except EvaluationStopped:
-            raise RunInterrupted(f"stopped during the evaluation at step {self.t}", saved=False) from None
+            raise RunInterrupted(f"stopped during the evaluation at {self.steps}", saved=False) from None
         for run in self.runs:
             run.evaluations.charge(run.wall_time())
         return self.results
@@ -274,8 +282,5 @@ def run_one_in_group(configs: Sequence[RunConfig], seed: int, *,
     run trains alone in a group of that width (idle members beside it), so it gives the numbers it
     gives inside any group. A checkpoint that cannot be restored is ignored, as a single run
     ignores it."""
-    def restored(state: dict | None) -> GroupRun:
-        return GroupRun([(configs, seed)], states=[state], on_progress=on_progress)
-
-    with restored_or_fresh(restored, state) as group:
+    with GroupRun([(configs, seed)], states=[state], on_progress=on_progress) as group:
         return group.train(should_stop, [checkpoint])[0]

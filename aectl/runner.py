@@ -314,15 +314,23 @@ def run_together(configs: Sequence[RunConfig], seed: int, *,
                  checkpoint: Checkpoint | None = None) -> list[RunResult]:
     """``run`` for configurations that differ only in how they evaluate: one training, each
     configuration's own result, in order (the same results as separate runs, see ``Run``)."""
-    first, *variants = configs
     state = checkpoint.load() if checkpoint is not None else None
-    if first.protocol.get("group_width"):  # the group engine, as a group of one
+    if configs[0].protocol.get("group_width"):  # the group engine, as a group of one
         from aectl.group_runner import run_one_in_group
         return run_one_in_group(configs, seed, should_stop=should_stop, on_progress=on_progress,
                                 checkpoint=checkpoint, state=state)
 
+    with restored_run(configs, seed, state, on_progress) as this_run:
+        this_run.train(should_stop, checkpoint)
+        return this_run.results
+
+
+def restored_run(configs: Sequence[RunConfig], seed: int, state: dict | None,
+                 on_progress: Callable[[int, int], None] | None = None) -> Run:
+    """A Run of ``configs`` (the first trains, the others are its evaluation variants) restored
+    from a checkpoint's ``state``, or a fresh one when there is none or it cannot be restored."""
     def restored(state: dict | None) -> Run:
-        this_run = Run(first, seed, on_progress, variants)
+        this_run = Run(configs[0], seed, on_progress, configs[1:])
         if state is not None:
             try:
                 this_run.load_state_dict(state)
@@ -331,9 +339,7 @@ def run_together(configs: Sequence[RunConfig], seed: int, *,
                 raise
         return this_run
 
-    with restored_or_fresh(restored, state) as this_run:
-        this_run.train(should_stop, checkpoint)
-        return this_run.results
+    return restored_or_fresh(restored, state)
 
 
 R = TypeVar("R")

@@ -219,20 +219,32 @@ class Heartbeat(threading.Thread):
         self.lost = threading.Event()
         self.done = threading.Event()
         self.gave_up: DatabaseError | None = None  # the outage outlasted --db-outage-limit
-        self.step: int | None = None   # the run's last step; one int written by the run's thread
+        # Each job's run's last step, written by the run's thread (the runs of a group are each at
+        # their own step).
+        self.steps: dict[int, int] = {}
 
-    def report(self, step: int, _total: int) -> None:
-        """The runner's on_progress: called after every training step, so it only stores a number."""
-        self.step = step
+    def report(self, step: int, total: int) -> None:
+        """The runner's on_progress for a run that serves every job: called after every training
+        step, so it only stores numbers."""
+        self.reporter(self.jobs)(step, total)
+
+    def reporter(self, jobs: list[queue.ClaimedJob]) -> Callable[[int, int], None]:
+        """The on_progress of the run (a member of a group) that serves ``jobs``."""
+        ids = [job.id for job in jobs]
+
+        def report(step: int, _total: int) -> None:
+            for job_id in ids:
+                self.steps[job_id] = step
+        return report
 
     def run(self) -> None:
         while not self.done.wait(max(min(self.lease_s / 3.0, HEARTBEAT_MAX_S), 0.05)):
-            step = self.step
             for job in self.jobs:
                 try:
                     # A variant that is no longer ours is fenced out when its result is written.
-                    if (not self.db.call("heartbeat", queue.heartbeat, self.engine, job, self.lease_s, step,
-                                         unless=self.done.is_set) and job is self.jobs[0]):
+                    if (not self.db.call("heartbeat", queue.heartbeat, self.engine, job, self.lease_s,
+                                         self.steps.get(job.id), unless=self.done.is_set)
+                            and job is self.jobs[0]):
                         self.lost.set()
                         return
                 except GaveUp:  # the run ended while the database was away
@@ -333,9 +345,12 @@ def run_job(engine, members: list[list[queue.ClaimedJob]], worker_id: str, optio
         if len(members) == 1:
             results = [run_together(configs[0], first.seed, checkpoint=checkpoints[0],
                                     on_progress=heartbeat.report, should_stop=stop)]
-        else:  # fresh runs only (claim_group), so nothing to resume
+        else:  # each run resumes from its own checkpoint, or starts, beside the others
+            states = [c.load() if c is not None else None for c in checkpoints]
             with GroupRun([(c, member[0].seed) for c, member in zip(configs, members)],
-                          on_progress=heartbeat.report) as group:
+                          states=states) as group:
+                for run, member in zip(group.runs, members):
+                    run.on_progress = heartbeat.reporter(member)
                 results = group.train(stop, checkpoints)
     except RunInterrupted as stopped:
         heartbeat.stop()
@@ -419,18 +434,18 @@ def claim_with_variants(engine, job: queue.ClaimedJob, options: WorkerOptions,
 
 
 def claim_group(engine, first: list[queue.ClaimedJob], options: WorkerOptions, slots: "JobSlots",
-                store: CheckpointStore | None, db: Outages) -> list[list[queue.ClaimedJob]]:
-    """``first`` (a run's jobs) and, when its protocol names a ``group_width``, the runs of the same
-    kind (aectl.group_runner.group_kind) that are pending and start from step 0, up to the width,
-    each with its evaluation variants: one group trains them all. A run with a checkpoint resumes
-    alone (a group of one gives it the numbers it would get in any group)."""
+                db: Outages) -> list[list[queue.ClaimedJob]]:
+    """``first`` (a run's jobs) and, when its protocol names a ``group_width``, the pending runs of
+    the same kind (aectl.group_runner.group_kind), up to the width, each with its evaluation
+    variants: one group trains them all, each run resuming from its own checkpoint or starting
+    from step 0 (a run's numbers do not depend on the group, nor on its neighbours' steps)."""
     from aectl.group_runner import group_kind, kind_of_spec
 
     members = [first]
     try:
         config = config_of(first[0])
         width = config.protocol.get("group_width", 0)
-        if not width or (store is not None and store.path(first[0].id).exists()):
+        if not width:
             return members
         kind = group_kind(config)
         same_kind = [config_id for config_id, spec in
@@ -446,10 +461,6 @@ def claim_group(engine, first: list[queue.ClaimedJob], options: WorkerOptions, s
             slots.give_back()
             break
         held.append(job.id)
-        if store is not None and store.path(job.id).exists():  # resumes alone, later
-            db.call("release", queue.release, engine, job)
-            slots.give_back()
-            continue
         member = claim_with_variants(engine, job, options, slots, db)
         held += [variant.id for variant in member[1:]]
         members.append(member)
@@ -488,7 +499,7 @@ def work_loop(options: WorkerOptions, stop: StopRequest, slots: JobSlots, tally:
                 _sleep_unless(should_stop, options.poll_s)
                 continue
             members = claim_group(engine, claim_with_variants(engine, job, options, slots, db), options,
-                                  slots, store, db)
+                                  slots, db)
             for outcome in run_job(engine, members, worker_id, options, should_stop, log, store, db):
                 tally.add(outcome)
     except SQLAlchemyError as error:  # not an outage (those are retried): say what failed, in one line

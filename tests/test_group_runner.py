@@ -2,6 +2,7 @@
 stacked model give each run numbers of its own, whoever its neighbours are."""
 
 import math
+import re
 
 import numpy as np
 import pytest
@@ -196,21 +197,37 @@ def test_a_diverging_member_ends_as_diverged_and_changes_nothing_for_the_others(
                          ids=lambda build: build.__name__)
 def test_a_member_stopped_in_one_group_resumes_bitwise_in_another(build):
     x, y, z = ([build(1e-3)], 0), ([build(1e-2)], 1), ([build(1e-4)], 2)
-    uninterrupted = run_group([x, y])[0]
+    uninterrupted = run_group([x, y])
+    z_alone = run_group([z])
     saved = [MemoryCheckpoint(), MemoryCheckpoint()]
     calls = iter(range(10_000))
     with GroupRun([y, x]) as first:
-        with pytest.raises(RunInterrupted):
-            first.train(should_stop=lambda: next(calls) >= 35, checkpoints=saved)
-    assert saved[1].state["t"] == 35
-    # z starting fresh beside x resuming is refused: a group's members are at the same step ...
-    with pytest.raises(ValueError, match="same step"):
-        GroupRun([x, z], states=[saved[1].state, None])
-    # ... and x resumes beside y's checkpoint, at another position, to the uninterrupted numbers.
-    with GroupRun([y, x], states=[saved[0].state, saved[1].state]) as later:
+        with pytest.raises(RunInterrupted, match="stopped at step 12"):
+            first.train(should_stop=lambda: next(calls) >= 12, checkpoints=saved)
+    assert saved[1].state["t"] == 12
+    # x and y resume, at other positions, beside z starting from step 0: z sits out the updates
+    # of steps 33-44 (its buffer holds no batch yet), then all three learn at different Adam
+    # steps. Each gives the numbers it gives in any other group.
+    with GroupRun([z, x, y], states=[None, saved[1].state, saved[0].state]) as later:
+        assert later.steps == "steps 0, 12, 12"
         resumed = later.train()
-    assert curves([resumed[1]]) == curves([uninterrupted])
-    assert resumed[1][0].resumed_at == [35]
+    assert curves(resumed[1:]) == curves(uninterrupted)
+    assert curves(resumed[:1]) == curves(z_alone)
+    assert resumed[1][0].resumed_at == [12] and resumed[0][0].resumed_at == []
+
+
+def test_a_checkpoint_that_cannot_be_restored_starts_its_member_from_step_0():
+    x, y = ([ddpg(1e-3)], 0), ([ddpg(1e-2)], 1)
+    fresh = run_group([x, y])
+    saved = [MemoryCheckpoint(), MemoryCheckpoint()]
+    calls = iter(range(10_000))
+    with GroupRun([x, y]) as first:
+        with pytest.raises(RunInterrupted):
+            first.train(should_stop=lambda: next(calls) >= 20, checkpoints=saved)
+    # x is handed y's checkpoint: another run's, refused; x starts over, y resumes.
+    with GroupRun([x, y], states=[saved[1].state, saved[1].state]) as later:
+        assert later.steps == "steps 0, 20"
+        assert curves(later.train()) == curves(fresh)
 
 
 def test_a_members_checkpoint_is_a_single_runs_and_round_trips_exactly():
@@ -238,9 +255,14 @@ def test_stacked_adam_takes_each_members_own_adam_step():
     singles = [torch.nn.Linear(5, 3) for _ in range(3)]
     lrs = [1e-3, 1e-2, 3e-4]
     optimizers = [torch.optim.Adam(m.parameters(), lr=lr) for m, lr in zip(singles, lrs)]
+    x = torch.randn(3, 7, 5)
+    for _ in range(3):   # the last member is 3 Adam steps ahead of the others (a resumed run)
+        optimizers[2].zero_grad()
+        (singles[2](x[2]) ** 2).mean().backward()
+        optimizers[2].step()
     stack = StackedParameters(singles)
     stacked_adam = StackedAdam(stack.all(), optimizers)
-    x = torch.randn(3, 7, 5)
+    assert stacked_adam.steps.tolist() == [0, 0, 3]
     for _ in range(5):
         losses = [(m(x[i]) ** 2).mean() for i, m in enumerate(singles)]
         for optimizer, loss in zip(optimizers, losses):
@@ -255,6 +277,8 @@ def test_stacked_adam_takes_each_members_own_adam_step():
         assert torch.allclose(stack["weight"][i].t(), module.weight, rtol=0, atol=1e-6)
         assert torch.allclose(stack["bias"][i, 0], module.bias, rtol=0, atol=1e-6)
     assert not torch.allclose(stack["weight"][0], stack["weight"][1])
+    stacked_adam.write_member(2, optimizers[2])
+    assert float(optimizers[2].state[singles[2].weight]["step"]) == 8
 
 
 def test_only_runs_of_one_kind_share_a_group():
@@ -461,6 +485,43 @@ def test_a_group_stopped_by_a_signal_is_released_whole_and_each_run_resumes_bitw
         assert (curve, returns) == (alone.eval_means, alone.episode_returns), (config.agent, seed)
 
 
+def test_runs_resumed_by_the_worker_share_a_group_with_runs_that_start_and_keep_their_numbers(tmp_path):
+    from aectl import sweeps, worker
+    from aectl.db import make_engine
+    from aectl.runner import run
+
+    url = f"sqlite:///{tmp_path / 'mixed.db'}"
+    grouped_sweep(tmp_path, url)
+
+    class StopAfter(worker.StopRequest):
+        def __init__(self, polls):
+            super().__init__()
+            self.polls = polls
+
+        def __call__(self):
+            self.polls -= 1
+            return self.polls < 0 or super().__call__()
+
+    stopped, _ = work(url, StopAfter(40))            # the first group stops near step 40
+    assert stopped["released"] >= 2 and stopped["done"] == 0
+    # One more seed of every setting (another sweep): new runs of each kind, to start beside the
+    # resumed ones.
+    more = tmp_path / "more.toml"
+    more.write_text(GROUPED_SWEEP.replace('name = "grouped"\nruns = 3', 'name = "more"\nruns = 4')
+                    .replace("runs = 2", "runs = 3"))
+    sweeps.create_sweep(make_engine(url), sweeps.plan_sweep(sweeps.load_sweep(str(more))))
+    outcomes, lines = work(url)
+    assert outcomes["done"] == 14
+    def group_of(line):
+        return {int(job) for job in re.findall(r"\d+", line.partition("in a group with job ")[2])}
+
+    mixed = [line for line in lines if "resumed from step" in line and group_of(line) & {11, 12, 13, 14}]
+    assert len(mixed) == stopped["released"], lines   # every resumed job, beside a new run
+    for (_, seed), (config, curve, returns) in recorded_runs(url).items():
+        alone = run(config, seed)
+        assert (curve, returns) == (alone.eval_means, alone.episode_returns), (config.agent, seed)
+
+
 def _pendulum(agent, **params):
     return RunConfig.build(agent, "Pendulum", params=params, protocol={"train_steps": 60, "eval_every": 30})
 
@@ -533,3 +594,17 @@ def test_the_stacked_bundle_search_finds_each_members_own_maximiser():
             torch.manual_seed(7)   # the single run starts from torch's generator
             alone = run.agent.q.argmax(obs[i], run.agent.params.bundle_iters)
             assert torch.allclose(together[i], alone, rtol=0, atol=1e-4), (together[i], alone)
+
+
+def test_the_heartbeat_records_each_group_members_own_step():
+    from types import SimpleNamespace
+
+    from aectl.worker import Heartbeat
+
+    jobs = [SimpleNamespace(id=job_id) for job_id in (4, 5, 9)]
+    heartbeat = Heartbeat(None, jobs, 60.0, None)
+    heartbeat.reporter(jobs[:2])(35, 60)    # a run resumed at step 35 and its evaluation variant
+    heartbeat.reporter(jobs[2:])(1, 60)     # a run that started beside it
+    assert heartbeat.steps == {4: 35, 5: 35, 9: 1}
+    heartbeat.report(40, 60)                # a run that serves every job
+    assert heartbeat.steps == {4: 40, 5: 40, 9: 40}

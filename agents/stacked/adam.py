@@ -5,13 +5,17 @@ The arithmetic is ``torch.optim.Adam``'s (no weight decay, no AMSGrad), at step 
     m <- beta1 m + (1 - beta1) g             v <- beta2 v + (1 - beta2) g^2
     p <- p - lr / (1 - beta1^k) * m / (sqrt(v) / sqrt(1 - beta2^k) + eps)
 
-The members of a group are at the same step (aectl/group_runner.py), so they share k. One call of
-the fused Adam kernel, with a learning rate of 1 and zeroed tensors in place of the parameters,
-leaves in those tensors each element's step direction, -m_hat / (sqrt(v_hat) + eps), and updates
-m and v; each member's slice is then scaled by its own learning rate and added to its weights: two
-passes over the weights besides the kernel's one, where the same arithmetic written out takes
-eight. Its state reads from and writes back into each member's ``torch.optim.Adam`` in that
-optimiser's own format, so a member's checkpoint is a single run's.
+Each member has its own k: a run resumed from a checkpoint can share a group with runs that have
+just started (aectl/group_runner.py). One call of the fused Adam kernel, with a learning rate of 1
+and zeroed tensors in place of the parameters, leaves in those tensors each element's step
+direction, -m_hat / (sqrt(v_hat) + eps), and updates m and v; each member's slice is then scaled by
+its own learning rate and added to its weights: two passes over the weights besides the kernel's
+one, where the same arithmetic written out takes eight. When the members' k are equal, as they are
+in a group that started together, the kernel takes the whole stacks once; otherwise once for each
+k, each member's slices taken from the call at its own k, so that an element is rounded the same
+way whatever its neighbours' k (the kernel rounds an element by where it sits in a tensor). Its
+state reads from and writes back into each member's ``torch.optim.Adam`` in that optimiser's own
+format, so a member's checkpoint is a single run's.
 """
 
 from __future__ import annotations
@@ -33,14 +37,12 @@ class StackedAdam:
         self.beta1, self.beta2 = group["betas"]
         self.eps = group["eps"]
         self.lr = torch.tensor([o.param_groups[0]["lr"] for o in optimizers]).reshape(len(optimizers), 1, 1)
-        self.step_count = torch.zeros((), dtype=torch.float32)
         self.exp_avgs = [torch.zeros_like(p) for p in self.params]
         self.exp_avg_sqs = [torch.zeros_like(p) for p in self.params]
         self.directions = [torch.zeros_like(p) for p in self.params]
-        steps = {self._load_member(member, optimizer) for member, optimizer in enumerate(optimizers)}
-        if len(steps) != 1:
-            raise ValueError(f"a group's optimisers must be at the same step, got {sorted(steps)}")
-        self.step_count.fill_(steps.pop())
+        # Each member's step count k; its 0-d slices are the step tensors the kernel reads.
+        self.steps = torch.tensor([self._load_member(member, optimizer)
+                                   for member, optimizer in enumerate(optimizers)], dtype=torch.float32)
 
     @classmethod
     def of_stack(cls, stack: StackedParameters, module: torch.nn.Module,
@@ -63,15 +65,38 @@ class StackedAdam:
 
     @torch.no_grad()
     def step(self) -> None:
-        self.step_count += 1
+        self.steps += 1
         for direction in self.directions:
             direction.zero_()
-        fused_adam_(self.directions, [p.grad for p in self.params], self.exp_avgs, self.exp_avg_sqs, [],
-                    [self.step_count] * len(self.params), amsgrad=False, lr=1.0, beta1=self.beta1,
-                    beta2=self.beta2, weight_decay=0.0, eps=self.eps, maximize=False,
-                    grad_scale=None, found_inf=None)
+        grads = [p.grad for p in self.params]
+        counts = self.steps.unique()
+        if len(counts) == 1:
+            self._fused(self.directions, grads, self.exp_avgs, self.exp_avg_sqs, counts[0])
+        else:
+            # The kernel rounds an element alike only within the same whole tensor (its vector
+            # lanes and scalar tail): one whole-stack call per step count, each member's slices
+            # taken from the call at its own count.
+            before = [[t.clone() for t in state] for state in (self.exp_avgs, self.exp_avg_sqs)]
+            for count in counts:
+                directions = [torch.zeros_like(p) for p in self.params]
+                exp_avgs, exp_avg_sqs = ([t.clone() for t in state] for state in before)
+                self._fused(directions, grads, exp_avgs, exp_avg_sqs, count)
+                members = self.steps == count
+                for mine, computed in zip((*self.directions, *self.exp_avgs, *self.exp_avg_sqs),
+                                          (*directions, *exp_avgs, *exp_avg_sqs)):
+                    mine[members] = computed[members]
         for p, direction in zip(self.params, self.directions):
             p.addcmul_(direction, self.lr)
+
+    def _fused(self, directions, grads, exp_avgs, exp_avg_sqs, count: torch.Tensor) -> None:
+        fused_adam_(directions, grads, exp_avgs, exp_avg_sqs, [], [count] * len(directions),
+                    amsgrad=False, lr=1.0, beta1=self.beta1, beta2=self.beta2, weight_decay=0.0,
+                    eps=self.eps, maximize=False, grad_scale=None, found_inf=None)
+
+    def member_tensors(self) -> list[torch.Tensor]:
+        """Every tensor of the state whose first dimension is the member (aectl/group_runner.py
+        holds a member's slices while the group updates without it)."""
+        return [*self.exp_avgs, *self.exp_avg_sqs, self.steps]
 
     # -- members' own optimisers -------------------------------------------------------------------
     def _member_params(self, optimizer: torch.optim.Optimizer) -> list[torch.Tensor]:
@@ -98,12 +123,12 @@ class StackedAdam:
     def write_member(self, member: int, optimizer: torch.optim.Optimizer) -> None:
         """Put member ``member``'s state into its optimiser, as ``torch.optim.Adam`` keeps it."""
         params = self._member_params(optimizer)
-        if float(self.step_count) == 0:
+        if float(self.steps[member]) == 0:
             for p in params:
                 optimizer.state.pop(p, None)
             return
         for p, m, v in zip(params, self.exp_avgs, self.exp_avg_sqs):
             optimizer.state[p] = {
-                "step": self.step_count.clone(),
+                "step": self.steps[member].clone(),
                 "exp_avg": member_view(m, member, p).clone(memory_format=torch.contiguous_format),
                 "exp_avg_sq": member_view(v, member, p).clone(memory_format=torch.contiguous_format)}

@@ -1,8 +1,12 @@
-"""What every stacked agent shares: putting a member's slice back into its own agent."""
+"""What every stacked agent shares: putting a member's slice back into its own agent, and keeping a
+member's slice as it is through an update."""
 
 from __future__ import annotations
 
-from typing import ClassVar
+import contextlib
+from typing import ClassVar, Iterator, Sequence
+
+import torch
 
 
 class StackedAgent:
@@ -22,6 +26,24 @@ class StackedAgent:
     def write_back(self, member: int) -> None:
         """Member ``member``'s whole training state into its agent (networks and optimisers)."""
         self._write(member, self.trained_stacks)
+
+    @contextlib.contextmanager
+    def unchanged(self, members: Sequence[int]) -> Iterator[None]:
+        """Members ``members``' slices of every trained stack (networks, targets, optimiser state)
+        as they were before the block: an update computes every slot, and a member that does not
+        learn yet must come out of it untouched."""
+        if not members:   # every live member learns: the common case, nothing to keep
+            yield
+            return
+        tensors = [t for name in self.trained_stacks for t in getattr(self, name).member_tensors()]
+        kept = [(i, [t[i].clone() for t in tensors]) for i in members]
+        try:
+            yield
+        finally:
+            with torch.no_grad():
+                for i, slices in kept:
+                    for t, before in zip(tensors, slices):
+                        t[i].copy_(before)
 
     def _write(self, member: int, names: tuple[str, ...]) -> None:
         agent = self.members[member]

@@ -71,6 +71,10 @@ class StackedParameters:
     def all(self) -> list[torch.Tensor]:
         return [self.tensors[n] for n in self.names]
 
+    def member_tensors(self) -> list[torch.Tensor]:
+        """The stacks whose first dimension is the member: every parameter."""
+        return self.all()
+
     @torch.no_grad()
     def write_member(self, member: int, module: nn.Module) -> None:
         """Copy member ``member``'s slice into ``module``'s own parameters."""
