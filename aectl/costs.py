@@ -24,6 +24,7 @@ import dataclasses
 import json
 import os
 import platform
+import statistics
 import tempfile
 import time
 from pathlib import Path
@@ -157,9 +158,15 @@ def _group_seconds(probe: RunConfig, width: int) -> tuple[float, float]:
         step_s = _seconds_per_step(group.step, TIMED_SECONDS * width, going=lambda: any(group.live)) / width
         if isinstance(group.runs[0].evaluate.episodes, GymEpisodes):
             return step_s, _evaluation_seconds(group.runs[0])   # evaluated member by member
-        started = time.perf_counter()
-        group.evaluate_live()
-        return step_s, (time.perf_counter() - started) / width
+        # The median of a few: one evaluation is milliseconds, which one pause of the process
+        # can multiply (seen: 15 ms against 2 ms on a quiet machine).
+        return step_s, statistics.median(_timed(group.evaluate_live) for _ in range(3)) / width
+
+
+def _timed(work: Callable[[], None]) -> float:
+    started = time.perf_counter()
+    work()
+    return time.perf_counter() - started
 
 
 def _evaluation_seconds(run) -> float:
