@@ -288,6 +288,19 @@ def test_a_method_evaluated_two_ways_keeps_its_colour_solid_for_sample_dashed_fo
     assert "shaded: ± 1 standard error over runs" in note and "Smoothing: none." in note
 
 
+def test_small_multiples_name_the_reference_lines_in_their_note_not_over_a_curve(url):
+    db = SyntheticDB(url)
+    plant(db, "bimodal-qlearning", settings=1)
+    db.engine.dispose()
+    drawn = _draw(url, "6.1", allow_partial=True)
+    panels = [ax for ax in drawn.figure.axes if ax.get_visible()]
+    assert len(panels) == 10
+    for ax in panels:
+        assert {line.get_gid() for line in ax.lines} >= {"reference:1.5", "reference:1.0"}
+        assert len(ax.texts) == 0
+    assert note_of(drawn.figure).endswith("Dotted lines: optimal action (1.5), sub-optimal action (1.0).")
+
+
 def test_nine_series_differ_in_colour_marker_and_line_style():
     names = [f"Method {i}" for i in range(9)]
     looks = series_looks(names)

@@ -128,7 +128,7 @@ def _style_axes(ax, xlabel: str, ylabel: str) -> None:
 
 def _references(ax, env: str, named: bool = True) -> None:
     """The environment's reference returns (Bimodal: the optimal and the sub-optimal action);
-    ``named`` writes what each is under its line (small multiples name them in one panel only)."""
+    ``named`` writes what each is under its line (small multiples name them in their note)."""
     for value, what in styling.REFERENCES.get(env, ()):
         ax.axhline(value, color="0.45", linewidth=0.8, linestyle=(0, (1, 1.5)), zorder=0.5,
                    gid=f"reference:{value:.1f}", label="_nolegend_")
@@ -321,7 +321,7 @@ def _small_multiples(curves, env: str, looks, title: str | None) -> Figure:
     axes = figure.subplots(rows, columns, squeeze=False, sharex=True, sharey=True)
     for i, (ax, (variant, curve)) in enumerate(zip(axes.flat, curves)):
         _draw_curve(ax, variant, curve, looks[variant.name], True, variant.name)
-        _references(ax, env, named=i == 0)
+        _references(ax, env, named=False)   # named in the note: in a small panel a name covers curves
         ax.set_title(f"{variant.name}\n({_runs_note(curve)})", fontsize=styling.SMALL_FONT)
         _style_axes(ax, "", "")
     for ax in list(axes.flat)[len(curves):]:
@@ -332,8 +332,16 @@ def _small_multiples(curves, env: str, looks, title: str | None) -> Figure:
     for ax in axes[:, 0]:
         ax.set_ylabel("Evaluation return", fontsize=styling.FONT)
     heading = f"{env}: best setting of each series{_smoothing(curves)}"
-    _finish(figure, axes, f"{title}. {heading}" if title else heading, _curves_note(curves, {env: True}))
+    _finish(figure, axes, f"{title}. {heading}" if title else heading,
+            _curves_note(curves, {env: True}) + _references_note(env))
     return figure
+
+
+def _references_note(env: str) -> str:
+    """" Dotted lines: optimal action (1.5), sub-optimal action (1.0).", or "" for an environment
+    without reference returns."""
+    named = [f"{what} ({value:.1f})" for value, what in styling.REFERENCES.get(env, ())]
+    return f" Dotted lines: {', '.join(named)}." if named else ""
 
 
 def _draw_curve(ax, variant: Variant, curve: LearningCurve, look: styling.Look, per_run: bool,
