@@ -8,6 +8,7 @@ checkout that is not installed: ``PYTHONPATH`` still wins, which is how ``benchm
 --tree`` measures another checkout.
 """
 
+import importlib.util
 import sys
 from pathlib import Path
 
@@ -16,3 +17,12 @@ REPO = HERE.parent
 sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != HERE]
 if str(REPO) not in sys.path:
     sys.path.append(str(REPO))
+
+
+def sibling(name: str):
+    """The module ``name``.py of this folder, loaded from its file (the folder is off sys.path)."""
+    spec = importlib.util.spec_from_file_location(f"benchmarks_{name}", HERE / f"{name}.py")
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module

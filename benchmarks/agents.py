@@ -24,10 +24,11 @@ For every (agent, environment) it measures, one torch thread per process:
 - Updates run as the runner runs them, inside ``aectl.runner.flushing_denormals`` where the
   measured checkout has it.
 
-For DDPG and SAC on Pendulum the peer is Stable-Baselines3 with matched settings: 200-200 networks,
-batch 32, one gradient step per environment step from the start (``learning_starts`` = batch),
-OU noise for DDPG, and for SAC one critic (``n_critics=1``) and a fixed entropy coefficient. Two
-comparisons, each with the same work on both sides:
+For DDPG and SAC on Pendulum the peer is Stable-Baselines3 with matched settings
+(benchmarks/sb3_peer.py: 200-200 networks, batch 32, one gradient step per environment step from
+the step aectl's first update comes, the two learning rates, OU noise for DDPG in action units,
+and for SAC one critic (``n_critics=1``) and a fixed entropy coefficient). Two comparisons, each
+with the same work on both sides:
 
 - **run-steps/s**: with the protocol's evaluations. The peer's ``model.learn`` runs with an
   ``EvalCallback`` evaluating 10 deterministic episodes every 100 steps, plus one evaluation
@@ -49,7 +50,7 @@ columns stay empty.
 
 from __future__ import annotations
 
-from _standalone import REPO  # first: takes this folder off sys.path (see benchmarks/_standalone.py)
+from _standalone import REPO, sibling  # first: takes this folder off sys.path (see benchmarks/_standalone.py)
 
 import argparse
 import contextlib
@@ -189,23 +190,11 @@ def measure_peer(algorithm: str, steps: int, repeats: int, eval_every: int, eval
     steps, ``eval_episodes`` deterministic episodes, as aectl's runs evaluate)."""
     _one_thread()
     import gymnasium as gym
-    import numpy as np
-    from stable_baselines3 import DDPG, SAC
     from stable_baselines3.common.callbacks import EvalCallback
     from stable_baselines3.common.evaluation import evaluate_policy
-    from stable_baselines3.common.noise import OrnsteinUhlenbeckActionNoise
 
     def build():
-        env = gym.make("Pendulum-v1")
-        common = dict(learning_rate=1e-3, buffer_size=steps, learning_starts=BATCH, batch_size=BATCH,
-                      tau=0.01, gamma=0.99, train_freq=1, gradient_steps=1, seed=0, device="cpu",
-                      verbose=0)
-        if algorithm == "DDPG":
-            noise = OrnsteinUhlenbeckActionNoise(np.zeros(1), 0.2 * np.ones(1), theta=0.15)
-            return DDPG("MlpPolicy", env, action_noise=noise,
-                        policy_kwargs=dict(net_arch=[200, 200]), **common)
-        return SAC("MlpPolicy", env, ent_coef=0.1,
-                   policy_kwargs=dict(net_arch=[200, 200], n_critics=1), **common)
+        return sibling("sb3_peer").sb3_model(algorithm.lower(), seed=0)
 
     started = time.perf_counter()
     model = build()

@@ -21,10 +21,9 @@ with the load of a shared machine; the answers' sizes and the load average.
 
 from __future__ import annotations
 
-from _standalone import HERE  # first: takes this folder off sys.path (see benchmarks/_standalone.py)
+from _standalone import sibling  # first: takes this folder off sys.path (see benchmarks/_standalone.py)
 
 import argparse
-import importlib.util
 import json
 import math
 import os
@@ -42,10 +41,7 @@ from pathlib import Path
 
 def chapter_database(path: Path, runs: int) -> None:
     """benchmarks/reports.py's builder (imported by path: this folder is not on sys.path)."""
-    spec = importlib.util.spec_from_file_location("reports_benchmark", HERE / "reports.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    info = module.build(path, runs)
+    info = sibling("reports").build(path, runs)
     print(f"built {info['runs']:,} runs of {info['configs']:,} configs, "
           f"{info['evaluations']:,} evaluation rows in {info['build_s']:.0f} s")
 

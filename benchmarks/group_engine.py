@@ -24,10 +24,9 @@ single runs from a database, to compare the engines in distribution.
 
 from __future__ import annotations
 
-from _standalone import HERE  # first: imports the project's packages, not this folder's files
+from _standalone import HERE, sibling  # first: imports the project's packages, not this folder's files
 
 import argparse
-import importlib.util
 import json
 import os
 import statistics
@@ -40,15 +39,6 @@ import torch
 from aectl.config import RunConfig
 from aectl.group_runner import GROUP_WIDTH, run_group
 from aectl.runner import run
-
-
-def _bimodal_outcomes():
-    """benchmarks/bimodal_outcomes.py, whose definitions of where a run ends this script shares."""
-    spec = importlib.util.spec_from_file_location("bimodal_outcomes", HERE / "bimodal_outcomes.py")
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 def timed(work) -> float:
@@ -81,7 +71,7 @@ def table_a1_setting(label: str) -> RunConfig:
 
 def outcomes(runs: int, label: str) -> None:
     config = table_a1_setting(label)
-    defined = _bimodal_outcomes()
+    defined = sibling("bimodal_outcomes")
     results = []
     for start in range(0, runs, GROUP_WIDTH):
         seeds = range(start, min(start + GROUP_WIDTH, runs))
