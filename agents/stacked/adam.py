@@ -69,9 +69,9 @@ class StackedAdam:
         for direction in self.directions:
             direction.zero_()
         grads = [p.grad for p in self.params]
-        counts = self.steps.unique()
+        counts = sorted(set(self.steps.tolist()))   # in Python: torch's unique costs 70 us a step
         if len(counts) == 1:
-            self._fused(self.directions, grads, self.exp_avgs, self.exp_avg_sqs, counts[0])
+            self._fused(self.directions, grads, self.exp_avgs, self.exp_avg_sqs, self.steps[0])
         else:
             # The kernel rounds an element alike only within the same whole tensor (its vector
             # lanes and scalar tail): one whole-stack call per step count, each member's slices
@@ -80,7 +80,7 @@ class StackedAdam:
             for count in counts:
                 directions = [torch.zeros_like(p) for p in self.params]
                 exp_avgs, exp_avg_sqs = ([t.clone() for t in state] for state in before)
-                self._fused(directions, grads, exp_avgs, exp_avg_sqs, count)
+                self._fused(directions, grads, exp_avgs, exp_avg_sqs, torch.tensor(count))
                 members = self.steps == count
                 for mine, computed in zip((*self.directions, *self.exp_avgs, *self.exp_avg_sqs),
                                           (*directions, *exp_avgs, *exp_avg_sqs)):
