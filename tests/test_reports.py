@@ -861,3 +861,26 @@ def test_a_run_shorter_than_the_smoothing_window_still_draws_a_curve():
     assert curve.window == 2
     assert curve.steps.tolist() == [100, 200]
     assert curve.mean.tolist() == [(-1050.0 + -850.0) / 2, (-750.0 + -550.0) / 2]
+
+
+def test_a_crowded_row_of_sensitivity_panels_labels_only_the_powers_of_ten():
+    import pandas as pd
+
+    from aectl.reports.selection import Variant
+
+    grid = [1e-5, 5e-5, 1e-4, 5e-4, 1e-3]
+    variant = Variant("s", "Bimodal", "SQL", "sql", ("actor_lr", "expert_lr", "reward_scale"), "SQL")
+    rows = [{"env": "Bimodal", "panel": panel, "param": panel, "value": value, "sweep": "s",
+             "label": "SQL", "score": 1.0, "se": 0.1}
+            for panel, values in (("actor_lr", grid), ("expert_lr", grid), ("reward_scale", [1, 10, 100]))
+            for value in values]
+
+    def labels(sens):
+        figure = sensitivity_figure(sens, [variant])
+        return [[t.get_text() for t in ax.get_xticklabels()] for ax in figure.axes if ax.get_visible()]
+
+    three = labels(pd.DataFrame(rows))
+    assert three[0] == ["1e-5", "", "1e-4", "", "1e-3"]      # every tick kept, 5e-x unlabelled
+    assert three[2] == ["1", "10", "100"]                      # all powers of ten: all labelled
+    two = labels(pd.DataFrame([row for row in rows if row["panel"] != "reward_scale"]))
+    assert two[0] == ["1e-5", "5e-5", "1e-4", "5e-4", "1e-3"]  # two panels a row have the room

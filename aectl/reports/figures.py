@@ -184,7 +184,7 @@ def sensitivity_figure(sens: pd.DataFrame, chosen: list[Variant], styles: dict |
                 continue
             panel = panels[env][c]
             data = sens[(sens["env"] == env) & (sens["panel"] == panel)]
-            diverged |= _draw_sensitivity_panel(ax, data, chosen, looks)
+            diverged |= _draw_sensitivity_panel(ax, data, chosen, looks, crowded=axes.shape[1] >= 3)
             _references(ax, env)
             ax.set_title(env, fontsize=styling.FONT)
             _style_axes(ax, _param_words(data), "Mean return over evaluations")
@@ -216,8 +216,11 @@ def _error_bars(points: pd.DataFrame, y: np.ndarray):
     return np.vstack([np.where(usable, below, np.nan), np.where(usable, above, np.nan)])
 
 
-def _draw_sensitivity_panel(ax, data: pd.DataFrame, chosen: list[Variant], looks) -> bool:
-    """Draw one panel's curves; True when a value was drawn as diverged."""
+def _draw_sensitivity_panel(ax, data: pd.DataFrame, chosen: list[Variant], looks,
+                            crowded: bool = False) -> bool:
+    """Draw one panel's curves; True when a value was drawn as diverged. ``crowded``: a panel of
+    a row of three or more, where a 1-5 grid's labels ("5e-4" beside "1e-3") run into each other:
+    every value keeps its tick, and only the powers of ten their labels."""
     values = data["value"].to_numpy()
     numeric = all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values)
     log_axis = numeric and all(float(v) > 0 for v in values)
@@ -242,8 +245,11 @@ def _draw_sensitivity_panel(ax, data: pd.DataFrame, chosen: list[Variant], looks
     if log_axis:
         ax.set_xscale("log")
     ticks = sorted(set(positions.values()))
-    ax.set_xticks(ticks, [_tick_label(v, data["panel"].iloc[0])
-                          for v in sorted(positions, key=lambda v: positions[v])])
+    labels = [_tick_label(v, data["panel"].iloc[0]) for v in sorted(positions, key=lambda v: positions[v])]
+    decades = [log_axis and math.log10(t).is_integer() for t in ticks]
+    if crowded and any(decades) and not all(decades):
+        labels = [label if decade else "" for label, decade in zip(labels, decades)]
+    ax.set_xticks(ticks, labels)
     ax.minorticks_off()
     if diverged_points:
         low, high = ax.get_ylim()
