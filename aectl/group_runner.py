@@ -169,11 +169,8 @@ class GroupRun:
         stacked_batch = Batch(*(torch.stack(field) for field in zip(*batches)))
         recorded = [i for i in learners if self.runs[i].diagnostics_due(self.runs[i].t)]
         resting = [i for i, alive in enumerate(self.live) if alive and i not in learners]
-        streams = [(self.generators[i], self.generators[i].get_state()) for i in resting]
-        with flushing_denormals(), self.stack.unchanged(resting):
+        with flushing_denormals(), self.stack.unchanged(resting, self.generators):
             losses, noted = self.stack.update(stacked_batch, record=bool(recorded))
-        for generator, state in streams:
-            generator.set_state(state)
         for i in learners:
             if not math.isfinite(float(losses[i])):
                 self._diverge(i)

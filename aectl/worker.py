@@ -223,10 +223,11 @@ class Heartbeat(threading.Thread):
         # their own step).
         self.steps: dict[int, int] = {}
 
-    def report(self, step: int, total: int) -> None:
+    def report(self, step: int, _total: int) -> None:
         """The runner's on_progress for a run that serves every job: called after every training
         step, so it only stores numbers."""
-        self.reporter(self.jobs)(step, total)
+        for job in self.jobs:
+            self.steps[job.id] = step
 
     def reporter(self, jobs: list[queue.ClaimedJob]) -> Callable[[int, int], None]:
         """The on_progress of the run (a member of a group) that serves ``jobs``."""

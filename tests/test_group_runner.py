@@ -441,68 +441,63 @@ def recorded_runs(url):
     return {key: (RunConfig(**json.loads(specs[key[0]])), curves[key], returns[key]) for key in returns}
 
 
-def test_the_worker_trains_runs_of_one_kind_in_groups_with_the_numbers_of_each_run_alone(tmp_path, url):
+def stop_after(polls):
+    """A worker's stop request that asks it to stop after ``polls`` polls (or on a signal)."""
+    from aectl import worker
+
+    class StopAfter(worker.StopRequest):
+        def __call__(self):
+            nonlocal polls
+            polls -= 1
+            return polls < 0 or super().__call__()
+
+    return StopAfter()
+
+
+def assert_each_run_gives_its_numbers_alone(url):
+    """Every finished job's recorded curve and episode returns are its run's alone (a group of one,
+    idle members beside it), whichever group trained it."""
     from aectl.runner import run
 
+    for (_, seed), (config, curve, returns) in recorded_runs(url).items():
+        alone = run(config, seed)
+        assert (curve, returns) == (alone.eval_means, alone.episode_returns), (config.agent, seed)
+
+
+def test_the_worker_trains_runs_of_one_kind_in_groups_with_the_numbers_of_each_run_alone(tmp_path, url):
     grouped_sweep(tmp_path, url)
     outcomes, lines = work(url)
     assert outcomes["done"] == 10
     groups = [line for line in lines if "in a group" in line]
     assert groups, lines                            # DDPG's six runs and SAC's two pairs, in groups
-    runs = recorded_runs(url)
-    assert len(runs) == 10
-    for (_, seed), (config, curve, returns) in runs.items():
-        alone = run(config, seed)                  # a group of one, idle members beside it
-        assert (curve, returns) == (alone.eval_means, alone.episode_returns), (config.agent, seed)
+    assert len(recorded_runs(url)) == 10
+    assert_each_run_gives_its_numbers_alone(url)
 
 
 def test_a_group_stopped_by_a_signal_is_released_whole_and_each_run_resumes_bitwise(tmp_path):
-    from aectl import worker
     from aectl.checkpoint import CheckpointStore
-    from aectl.runner import run
 
     url = f"sqlite:///{tmp_path / 'stopped.db'}"
     grouped_sweep(tmp_path, url)
 
-    class StopAfter(worker.StopRequest):
-        def __init__(self, polls):
-            super().__init__()
-            self.polls = polls
-
-        def __call__(self):
-            self.polls -= 1
-            return self.polls < 0 or super().__call__()
-
-    outcomes, lines = work(url, StopAfter(40))
+    outcomes, lines = work(url, stop_after(40))
     assert outcomes["released"] >= 2 and outcomes["done"] == 0, lines
     store = CheckpointStore.for_database(url)
     assert any(store.path(job_id).exists() for job_id in range(1, 11))
     outcomes, lines = work(url)
     assert outcomes["done"] == 10
     assert any("resumed from step" in line for line in lines), lines
-    for (_, seed), (config, curve, returns) in recorded_runs(url).items():
-        alone = run(config, seed)
-        assert (curve, returns) == (alone.eval_means, alone.episode_returns), (config.agent, seed)
+    assert_each_run_gives_its_numbers_alone(url)
 
 
 def test_runs_resumed_by_the_worker_share_a_group_with_runs_that_start_and_keep_their_numbers(tmp_path):
-    from aectl import sweeps, worker
+    from aectl import sweeps
     from aectl.db import make_engine
-    from aectl.runner import run
 
     url = f"sqlite:///{tmp_path / 'mixed.db'}"
     grouped_sweep(tmp_path, url)
 
-    class StopAfter(worker.StopRequest):
-        def __init__(self, polls):
-            super().__init__()
-            self.polls = polls
-
-        def __call__(self):
-            self.polls -= 1
-            return self.polls < 0 or super().__call__()
-
-    stopped, _ = work(url, StopAfter(40))            # the first group stops near step 40
+    stopped, _ = work(url, stop_after(40))            # the first group stops near step 40
     assert stopped["released"] >= 2 and stopped["done"] == 0
     # One more seed of every setting (another sweep): new runs of each kind, to start beside the
     # resumed ones.
@@ -512,14 +507,13 @@ def test_runs_resumed_by_the_worker_share_a_group_with_runs_that_start_and_keep_
     sweeps.create_sweep(make_engine(url), sweeps.plan_sweep(sweeps.load_sweep(str(more))))
     outcomes, lines = work(url)
     assert outcomes["done"] == 14
+
     def group_of(line):
         return {int(job) for job in re.findall(r"\d+", line.partition("in a group with job ")[2])}
 
     mixed = [line for line in lines if "resumed from step" in line and group_of(line) & {11, 12, 13, 14}]
     assert len(mixed) == stopped["released"], lines   # every resumed job, beside a new run
-    for (_, seed), (config, curve, returns) in recorded_runs(url).items():
-        alone = run(config, seed)
-        assert (curve, returns) == (alone.eval_means, alone.episode_returns), (config.agent, seed)
+    assert_each_run_gives_its_numbers_alone(url)
 
 
 def _pendulum(agent, **params):

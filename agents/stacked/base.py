@@ -28,22 +28,23 @@ class StackedAgent:
         self._write(member, self.trained_stacks)
 
     @contextlib.contextmanager
-    def unchanged(self, members: Sequence[int]) -> Iterator[None]:
+    def unchanged(self, members: Sequence[int], generators: Sequence[torch.Generator]) -> Iterator[None]:
         """Members ``members``' slices of every trained stack (networks, targets, optimiser state)
-        as they were before the block: an update computes every slot, and a member that does not
-        learn yet must come out of it untouched."""
+        and their ``generators`` (one per slot) as they were before the block: an update computes
+        every slot, and a member that does not learn yet must come out of it untouched."""
         if not members:   # every live member learns: the common case, nothing to keep
             yield
             return
         tensors = [t for name in self.trained_stacks for t in getattr(self, name).member_tensors()]
-        kept = [(i, [t[i].clone() for t in tensors]) for i in members]
+        kept = [(i, [t[i].clone() for t in tensors], generators[i].get_state()) for i in members]
         try:
             yield
         finally:
             with torch.no_grad():
-                for i, slices in kept:
+                for i, slices, stream in kept:
                     for t, before in zip(tensors, slices):
                         t[i].copy_(before)
+                    generators[i].set_state(stream)
 
     def _write(self, member: int, names: tuple[str, ...]) -> None:
         agent = self.members[member]
