@@ -38,7 +38,7 @@ from agents.fast.ccem_actor_step import ccem_actor_step
 from agents.mixture import GaussianMixture, MixturePolicyHead
 from agents.networks import MEAN_INITS, LateFusionQ, StateLayer, adam, descend, soft_update
 from agents.params import MOST_COMPONENTS, MOST_ITERATIONS, MOST_PER_STATE, AgentParams, param
-from agents.picnn_network import PICNNHead
+from agents.picnn_network import PICNN_INIT_HELP, PICNNHead
 from agents.registry import register
 from agents.replay import Batch
 from agents.targets import next_values_whole_batch
@@ -71,6 +71,7 @@ class ActorExpertParams(AgentParams):
     mean_init: str = param("hidden", choices=MEAN_INITS,
                            help="the Actor's mean head: 'hidden' initialiser (the original's: components "
                                 "start apart) or 'small' +-3e-3 (all start at the centre)")
+    picnn_init: str = param("hidden", choices=MEAN_INITS, help=PICNN_INIT_HELP + "; expert='picnn' only")
     likelihood_floor: float = param(1e-30, low=0.0, high=1.0,
                                     help="CCEM fits log max(pi(a|s), floor), as the original's clipped "
                                          "density: elites below it give no gradient; 0: exact log pi")
@@ -80,7 +81,7 @@ class ActorExpertNetwork(nn.Module):
     """Actor branch (mixture) and Expert branch (late-fusion Q or PICNN), sharing the first layer or not."""
 
     def __init__(self, obs_dim: int, low: torch.Tensor, high: torch.Tensor, num_components: int,
-                 shared: bool, expert: str = "free", mean_init: str = "hidden"):
+                 shared: bool, expert: str = "free", mean_init: str = "hidden", picnn_init: str = "hidden"):
         super().__init__()
         self.actor_state = StateLayer(obs_dim)
         self.expert_state = self.actor_state if shared else StateLayer(obs_dim)
@@ -89,7 +90,7 @@ class ActorExpertNetwork(nn.Module):
         self.concave = expert == "picnn"
         self.expert: PICNNHead | LateFusionQ
         if self.concave:
-            self.expert = PICNNHead(obs_dim, self.expert_state.out_dim, low, high)
+            self.expert = PICNNHead(obs_dim, self.expert_state.out_dim, low, high, output_init=picnn_init)
         else:
             self.expert = LateFusionQ(self.expert_state.out_dim, low.numel())
 
@@ -142,7 +143,7 @@ class ActorExpert(Agent):
         super().__init__(obs_space, action_space, params, rng)
         self.net = ActorExpertNetwork(self.obs_dim, self.low, self.high, params.num_components,
                                       shared=params.architecture == "shared", expert=params.expert,
-                                      mean_init=params.mean_init)
+                                      mean_init=params.mean_init, picnn_init=params.picnn_init)
         self.target = copy.deepcopy(self.net).requires_grad_(False)
         # With a shared first layer both losses train it, each with its own learning rate.
         self.actor_optimizer = adam(self.net.actor_parameters(), params.actor_lr)

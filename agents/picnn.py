@@ -30,9 +30,9 @@ import torch
 from torch.nn import functional as F
 
 from agents.base import Agent, obs_tensor
-from agents.networks import adam, descend, soft_update
+from agents.networks import MEAN_INITS, adam, descend, soft_update
 from agents.params import MOST_ITERATIONS, AgentParams, param
-from agents.picnn_network import PICNN
+from agents.picnn_network import PICNN, PICNN_INIT_HELP
 from agents.registry import register
 from agents.replay import Batch
 from agents.targets import next_values_live_rows
@@ -43,6 +43,7 @@ class PICNNParams(AgentParams):
     expert_lr: float = param(1e-2, positive=True, high=1.0, help="action-value learning rate")
     bundle_iters: int = param(5, low=1, high=MOST_ITERATIONS,
                               help="bundle entropy iterations per maximisation")
+    picnn_init: str = param("hidden", choices=MEAN_INITS, help=PICNN_INIT_HELP)
 
 
 @register
@@ -56,7 +57,7 @@ class PICNNAgent(Agent):
 
     def __init__(self, obs_space, action_space, params: PICNNParams, rng: np.random.Generator):
         super().__init__(obs_space, action_space, params, rng)
-        self.q = PICNN(self.obs_dim, self.low, self.high)
+        self.q = PICNN(self.obs_dim, self.low, self.high, output_init=params.picnn_init)
         self.q_target = copy.deepcopy(self.q).requires_grad_(False)
         self.optimizer = adam(self.q.parameters(), params.expert_lr)
 

@@ -16,11 +16,14 @@ affine function of a to a combination of the previous z with weights Wz >= 0 (pr
 every update) and gates relu(.) >= 0; relu is convex and non-decreasing. The entropy term (as in
 the original implementation) is convex and keeps the maximiser strictly inside the box.
 
-Initialisation: hidden weights uniform in +-sqrt(3 / fan_in), non-negative ones in
-[0, sqrt(3 / fan_in)], the layers into the scalar f in +-3e-3 ([0, 3e-3]). Biases are uniform in
-+-sqrt(3 / width), as in the original implementation, rather than 0: at an all-zero state
-(Bimodal's), zero biases would leave every relu of the convex path exactly at 0, without
-gradient, and f linear in a.
+Initialisation: weights uniform in +-sqrt(3 / fan_in), non-negative ones in [0, sqrt(3 / fan_in)],
+biases uniform in +-sqrt(3 / width), as in the original implementation, rather than 0: at an
+all-zero state (Bimodal's), zero biases would leave every relu of the convex path exactly at 0,
+without gradient, and f linear in a. The layers into the scalar f get the same initialiser
+(``output_init = "hidden"``, the original's): f then starts with a slope in a of order 1, so each
+run's first maximiser lies at its own place in the box. ``output_init = "small"`` gives those
+layers +-3e-3 ([0, 3e-3]): f starts near 0, Q is the entropy term alone, and every run's first
+maximiser is the centre of the box.
 """
 
 from __future__ import annotations
@@ -32,8 +35,10 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from agents.networks import HIDDEN, OUTPUT_INIT, StateLayer
+from agents.networks import HIDDEN, MEAN_INITS, OUTPUT_INIT, StateLayer
 
+PICNN_INIT_HELP = ("the layers into the convex output f: 'hidden' initialiser (the original's: each run's "
+                   "first maximiser at its own place in the box) or 'small' +-3e-3 (at the centre)")
 ENTROPY_CLIP = 1e-4            # x is clipped to [1e-4, 1 - 1e-4] inside the entropy term
 BUNDLE_BOUNDS = (0.03, 0.97)   # bundle-entropy iterates stay this far inside the box
 # Barrier method for the bundle subproblem's dual (actions of more than one dimension).
@@ -44,13 +49,14 @@ LINE_SEARCH_STEPS, LINE_SEARCH_SHRINK, ARMIJO = 12, 0.5, 0.25
 RIDGE = 1e-9                  # keeps the Newton system solvable where sigmoid saturates
 
 
-def picnn_layer(in_dim: int, out_dim: int, bias: bool = True, *, output: bool = False,
+def picnn_layer(in_dim: int, out_dim: int, bias: bool = True, *, small: bool = False,
                 non_negative: bool = False) -> nn.Linear:
+    """A layer initialised like a hidden layer, or (``small``) within +-3e-3."""
     layer = nn.Linear(in_dim, out_dim, bias=bias)
-    bound = OUTPUT_INIT if output else math.sqrt(3.0 / in_dim)
+    bound = OUTPUT_INIT if small else math.sqrt(3.0 / in_dim)
     nn.init.uniform_(layer.weight, 0.0 if non_negative else -bound, bound)
     if bias:
-        bias_bound = OUTPUT_INIT if output else math.sqrt(3.0 / out_dim)
+        bias_bound = OUTPUT_INIT if small else math.sqrt(3.0 / out_dim)
         nn.init.uniform_(layer.bias, -bias_bound, bias_bound)
     return layer
 
@@ -62,8 +68,11 @@ class PICNNHead(nn.Module):
     range: torch.Tensor
 
     def __init__(self, obs_dim: int, feature_dim: int, low: torch.Tensor, high: torch.Tensor,
-                 hidden: int = HIDDEN):
+                 hidden: int = HIDDEN, output_init: str = "hidden"):
         super().__init__()
+        if output_init not in MEAN_INITS:
+            raise ValueError(f"output_init must be one of {', '.join(MEAN_INITS)}, got {output_init!r}")
+        small = output_init == "small"
         d = low.numel()
         self.register_buffer("low", low.clone())
         self.register_buffer("range", high - low)
@@ -78,9 +87,9 @@ class PICNNHead(nn.Module):
         self.u1 = picnn_layer(feature_dim, hidden)
         # into f
         self.z2_gate = picnn_layer(hidden, hidden)
-        self.z2 = picnn_layer(hidden, 1, bias=False, output=True, non_negative=True)
-        self.y2_gate, self.y2 = picnn_layer(hidden, d), picnn_layer(d, 1, bias=False, output=True)
-        self.u2_out = picnn_layer(hidden, 1, output=True)
+        self.z2 = picnn_layer(hidden, 1, bias=False, small=small, non_negative=True)
+        self.y2_gate, self.y2 = picnn_layer(hidden, d), picnn_layer(d, 1, bias=False, small=small)
+        self.u2_out = picnn_layer(hidden, 1, small=small)
 
     def convex_part(self, obs: torch.Tensor, features: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """f(s, a), convex in a; actions [B, D] -> [B], or [B, N, D] (N per state) -> [B, N]."""
@@ -119,10 +128,10 @@ def negative_entropy(x: torch.Tensor) -> torch.Tensor:
 class PICNN(nn.Module):
     """The complete network: state -> FC 200 (u1) -> PICNN head."""
 
-    def __init__(self, obs_dim: int, low: torch.Tensor, high: torch.Tensor):
+    def __init__(self, obs_dim: int, low: torch.Tensor, high: torch.Tensor, output_init: str = "hidden"):
         super().__init__()
         self.state = StateLayer(obs_dim)
-        self.head = PICNNHead(obs_dim, self.state.out_dim, low, high)
+        self.head = PICNNHead(obs_dim, self.state.out_dim, low, high, output_init=output_init)
 
     def forward(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         return self.head(obs, self.state(obs), actions)

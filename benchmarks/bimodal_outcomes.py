@@ -1,7 +1,7 @@
 """Where Bimodal runs end and how fast they get there, per variant, from an aectl database.
 
     python benchmarks/bimodal_outcomes.py --db sqlite:///after.db [--sweep table-a1-settings]
-        [--format md|csv] [--runs-csv runs.csv] [--seeds N] [--best]
+        [--format md|csv] [--runs-csv runs.csv] [--seeds N] [--best | --by PARAM]
 
 Per variant (label): the fraction of runs whose final evaluation is at the global peak (>= 1.4;
 the peak is 1.5), at the local peak (0.9 <= final < 1.4; the peak is 1.0) or elsewhere (diverged
@@ -10,8 +10,9 @@ the thesis' selection score (the mean over runs of each run's mean evaluation, a
 scoring -inf, aectl/reports/selection.py) with its standard error; and the first step at which the
 run-averaged curve reaches 1.3 ("-" if it never does). ``--runs-csv`` writes one row per run.
 A sweep of one setting per variant (Table A.1's) is read whole; ``--best`` reads a sweep of grids
-at each variant's best setting, as `aectl best-params` chooses it. Everything is read through
-aectl.api, read-only.
+at each variant's best setting, as `aectl best-params` chooses it; ``--by expert_lr`` gives a row
+per variant and value of that parameter (a grid over one parameter, read setting by setting).
+Everything is read through aectl.api, read-only.
 """
 
 from __future__ import annotations
@@ -82,6 +83,17 @@ def summary(runs: pd.DataFrame, curves: pd.DataFrame) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
+def split_by(runs: pd.DataFrame, curves: pd.DataFrame, param: str) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """Each run's label extended by its value of ``param`` ("PICNN, expert_lr 0.05"), in runs and curves."""
+    runs = runs.copy()
+    runs["label"] = [f"{label}, {param} {value:g}" if isinstance(value, float)
+                     else f"{label}, {param} {value}"
+                     for label, value in zip(runs["label"], runs[param])]
+    curves = curves.copy()
+    curves["label"] = curves["job_id"].map(dict(zip(runs["job_id"], runs["label"])))
+    return runs, curves[curves["label"].notna()]
+
+
 def markdown(table: pd.DataFrame) -> str:
     header = ["variant", "runs", "final >= 1.4", "0.9-1.4 (local)", "elsewhere", "diverged",
               *(f"eval @ {s}" for s in STEPS), "score ± SE", f"steps to {REACH}"]
@@ -104,8 +116,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--runs-csv", default=None, help="also write one row per run to this file")
     parser.add_argument("--seeds", type=int, default=None,
                         help="only seeds 0 .. SEEDS-1 (to compare databases on the same seeds)")
-    parser.add_argument("--best", action="store_true",
+    choice = parser.add_mutually_exclusive_group()
+    choice.add_argument("--best", action="store_true",
                         help="only each variant's best setting (aectl best-params' choice)")
+    choice.add_argument("--by", metavar="PARAM", default=None,
+                        help="a row per variant and value of this parameter, e.g. expert_lr")
     args = parser.parse_args(argv)
     try:
         runs = api.runs(args.db, sweep=args.sweep, env="Bimodal")
@@ -123,6 +138,11 @@ def main(argv: list[str] | None = None) -> int:
     if runs.empty:
         print("error: no finished Bimodal runs in this selection", file=sys.stderr)
         return 2
+    if args.by is not None:
+        if args.by not in runs.columns:
+            print(f"error: no run has a parameter {args.by!r}", file=sys.stderr)
+            return 2
+        runs, curves = split_by(runs, curves, args.by)
     table = summary(runs, curves)
     print(markdown(table) if args.format == "md" else table.to_csv(index=False, float_format="%.6g"),
           end="\n")

@@ -18,7 +18,13 @@ from aectl import progress, queue, sweeps, worker
 from aectl.console import Ticker
 from aectl.costs import CostCache, RunCost, cost_kind
 from aectl.db import Job, db_now, make_engine
-from test_cli import _created, _fake_result, _loop, aectl
+from test_cli import TWO_AGENTS, _created, _fake_result, _loop, aectl
+
+# TWO_AGENTS with both experiments at 20 training steps (its protocol table is its second's only).
+TWENTY_STEPS = TWO_AGENTS.replace(
+    'agent = "ae"\nenv = "Bimodal"\n',
+    'agent = "ae"\nenv = "Bimodal"\n'
+    "[experiments.protocol]\ntrain_steps = 20\neval_every = 10\nbatch_size = 8\n", 1)
 
 
 def _wait_for(condition, what: str, timeout: float = 60.0):
@@ -32,7 +38,7 @@ def _wait_for(condition, what: str, timeout: float = 60.0):
 
 
 def test_a_running_jobs_step_is_in_the_database_in_status_and_in_the_workers_line(tmp_path, fake_runs):
-    url = _created(tmp_path)                                 # 4 jobs of 20 training steps
+    url = _created(tmp_path, TWENTY_STEPS)                   # 4 jobs of 20 training steps
     release = threading.Event()
 
     def slow_run(config, seed, on_progress=None, **_):

@@ -27,7 +27,7 @@ from agents.naf import NAF
 from agents.optimal_q import OptimalQ
 from agents.params import ParamError, parse_params
 from agents.picnn import PICNNAgent
-from agents.picnn_network import PICNN, bundle_entropy, minimise_bundle_model, negative_entropy
+from agents.picnn_network import BUNDLE_BOUNDS, PICNN, bundle_entropy, minimise_bundle_model, negative_entropy
 from agents.qt_opt import QTOptParams, cross_entropy_search
 from agents.replay import Batch
 from agents.sql import SoftQLearning, rbf_kernel, soft_value
@@ -176,7 +176,7 @@ def test_picnn_stays_concave_in_the_action_after_updates(action_dim):
         agent.q.head.z1.weight.normal_(0, 1.0)
         agent.q.head.z2.weight.normal_(0, 1.0)
     with pytest.raises(AssertionError):
-        assert_concave_in_action(agent.q, obs, agent.low, agent.high)
+        assert_concave_in_action(agent.q, obs, agent.low, agent.high, chords=2000)
 
 
 def test_bundle_entropy_finds_the_maximum_of_a_known_concave_function():
@@ -215,11 +215,39 @@ def test_picnn_argmax_reaches_the_networks_maximum():
     torch.manual_seed(3)
     net = PICNN(3, LOW, HIGH)
     obs = torch.randn(16, 3)
-    grid = torch.linspace(-2, 2, 2001).view(1, -1, 1).expand(16, -1, -1)
+    # The search keeps to x in BUNDLE_BOUNDS of the box, where a steep f can put the maximum.
+    inner = [float(net.head.from_unit(torch.tensor(x))) for x in BUNDLE_BOUNDS]
+    grid = torch.linspace(*inner, 2001).view(1, -1, 1).expand(16, -1, -1)
     with torch.no_grad():
         best = net(obs, grid).max(1).values
         found = net(obs, net.argmax(obs, iterations=20))
     assert (best - found).max() < 1e-3 * best.abs().max().clamp(min=1.0)
+
+
+def test_picnn_first_maximiser_starts_anywhere_or_at_the_centre():
+    """'hidden' (the original's, the default): the layers into f start like hidden layers, so f
+    has a slope in a and each seed's first greedy action on Bimodal lies at its own place in the
+    box; 'small': f starts near 0, Q is the entropy term alone and every seed's maximiser is the
+    centre. The same holds for Actor-Expert's PICNN Expert, which builds the same head."""
+    assert PICNNAgent.Params().picnn_init == "hidden"
+    assert ActorExpert.Params().picnn_init == "hidden"
+    box, state = spaces.Box(-2, 2, shape=(1,)), torch.zeros(1, 1)
+    greedy = {}
+    for init in ("hidden", "small"):
+        actions = []
+        for seed in range(16):
+            torch.manual_seed(seed)
+            agent = build_agent(PICNNAgent, spaces.Box(-1, 1, shape=(1,)), box, picnn_init=init)
+            actions.append(float(agent.q.argmax(state, iterations=20)))
+        greedy[init] = np.array(actions)
+    assert np.abs(greedy["small"]).max() < 0.05
+    assert (greedy["hidden"] < -0.5).any() and (greedy["hidden"] > 0.5).any()
+    torch.manual_seed(0)
+    expert = build_agent(ActorExpert, spaces.Box(-1, 1, shape=(1,)), box, expert="picnn",
+                         picnn_init="small").net.expert
+    assert expert.u2_out.bias.abs().max() <= 3e-3 and expert.y2.weight.abs().max() <= 3e-3
+    with pytest.raises(ParamError, match="picnn_init"):
+        build_agent(PICNNAgent, spaces.Box(-1, 1, shape=(1,)), box, picnn_init="wide")
 
 
 # -- Soft Q-learning ---------------------------------------------------------------------------------
