@@ -1,12 +1,14 @@
-"""Bad input, every command: the installed `aectl` answers with one line, exit status 2, and changes nothing.
+"""Bad input, every command: `aectl` answers with one line, exit status 2, and changes nothing.
 
-Each case runs the real console script in a directory of its own holding a copy of one small
+Each case runs in a process of its own, in a directory of its own holding a copy of one small
 database (a sweep with a finished, a failed and pending jobs; the default `aectl.db`, so no --db is
 needed) and whatever files the case brings. After it: exit status 2, exactly one line on stderr
 starting with "aectl: error:" and holding the expected words, nothing on stdout, no "Traceback",
 every table of the database with the same rows (counts and a hash of the rows), and no file added,
-removed or changed in the directory. The cases run side by side (each is a process of its own; most
-of their time is Python starting and importing), so the table takes about a minute.
+removed or changed in the directory. The cases' processes are forked from one interpreter that
+has imported aectl once (tests/cli_forks.py): as console-script processes, most of each case's
+time was Python starting and importing. A sample of the cases, one per command, also runs as the
+installed console script, which must answer exactly as the forked process did.
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ from __future__ import annotations
 import concurrent.futures
 import dataclasses
 import hashlib
+import json
 import os
 import shutil
 import sqlite3
@@ -25,7 +28,8 @@ from typing import Callable
 import pytest
 
 AECTL = str(Path(sys.executable).parent / "aectl")
-PARALLEL = 6   # processes at once: they wait on imports and the disk as much as on the cores
+FORKS = str(Path(__file__).with_name("cli_forks.py"))
+PARALLEL = 4   # processes at once: they wait on the disk as much as on the cores
 
 
 @dataclasses.dataclass(frozen=True)
@@ -387,9 +391,17 @@ class Outcome:
     tables_after: object
     files_before: dict
     files_after: dict
+    directory: str   # the case's directory, which a message may name
+
+    def shown_stdout(self) -> str:
+        return self.stdout.replace(self.directory, "<case>")
+
+    def shown_stderr(self) -> str:
+        return self.stderr.replace(self.directory, "<case>")
 
 
-def run_case(item: Case, root: Path, databases: dict[str, Path]) -> Outcome:
+def prepare_case(item: Case, root: Path, databases: dict[str, Path]) -> Path:
+    """The case's directory: a copy of its database and the files it brings."""
     directory = root / item.id
     directory.mkdir()
     source = databases[item.database]
@@ -402,34 +414,73 @@ def run_case(item: Case, root: Path, databases: dict[str, Path]) -> Outcome:
             target.write_bytes(b"\xff\xfe not utf-8 \x80")
         else:
             target.write_text(text)
-    tables_before, files_before = table_digests(directory / "aectl.db"), directory_listing(directory)
+    return directory
+
+
+def case_environment(root: Path) -> dict[str, str]:
     env = {key: value for key, value in os.environ.items() if not key.startswith("AECTL_")}
     env["AECTL_CACHE_DIR"] = str(root / "cache")
     env["COLUMNS"] = "200"
-    done = subprocess.run([AECTL, *item.args], cwd=directory, env=env, capture_output=True, text=True,
-                          timeout=300)
+    return env
+
+
+def run_cases(items: list[Case], root: Path, databases: dict[str, Path]) -> dict[str, Outcome]:
+    """Every case in a forked process of its own (tests/cli_forks.py), PARALLEL at a time."""
+    directories = {item.id: prepare_case(item, root / "cases", databases) for item in items}
+    before = {name: (table_digests(d / "aectl.db"), directory_listing(d)) for name, d in directories.items()}
+    output = root / "output"
+    output.mkdir()
+    env = case_environment(root)
+    request = {"parallel": PARALLEL, "cases": [
+        {"args": list(item.args), "cwd": str(directories[item.id]), "env": env,
+         "out": str(output / f"{item.id}.out"), "err": str(output / f"{item.id}.err")} for item in items]}
+    done = subprocess.run([sys.executable, FORKS], input=json.dumps(request), capture_output=True,
+                          text=True, env=env, timeout=900)
+    assert done.returncode == 0, done.stderr
+    codes = json.loads(done.stdout)
+    outcomes = {}
+    for item, code in zip(items, codes):
+        directory = directories[item.id]
+        outcomes[item.id] = Outcome(code, (output / f"{item.id}.out").read_text(errors="replace"),
+                                    (output / f"{item.id}.err").read_text(errors="replace"),
+                                    *before[item.id][:1], table_digests(directory / "aectl.db"),
+                                    before[item.id][1], directory_listing(directory), str(directory))
+    return outcomes
+
+
+def run_console_script(item: Case, root: Path, databases: dict[str, Path]) -> Outcome:
+    """One case as the installed console script, a new interpreter of its own."""
+    directory = prepare_case(item, root, databases)
+    tables_before, files_before = table_digests(directory / "aectl.db"), directory_listing(directory)
+    done = subprocess.run([AECTL, *item.args], cwd=directory, env=case_environment(root),
+                          capture_output=True, text=True, timeout=300)
     return Outcome(done.returncode, done.stdout, done.stderr, tables_before,
-                   table_digests(directory / "aectl.db"), files_before, directory_listing(directory))
+                   table_digests(directory / "aectl.db"), files_before, directory_listing(directory),
+                   str(directory))
 
 
 @pytest.fixture(scope="module")
-def outcomes(tmp_path_factory) -> dict[str, Outcome]:
-    """Every case of the table, run side by side once."""
-    root = tmp_path_factory.mktemp("bad-inputs")
+def databases(tmp_path_factory) -> dict[str, Path]:
+    """The template database and its damaged copies, each case's starting point."""
+    root = tmp_path_factory.mktemp("bad-input-databases")
     template = root / "base.db"
     _template(template)
-    databases = {}
+    paths = {}
     for name, damage in DATABASES.items():
         path = root / f"{name}.db"
         shutil.copyfile(template, path)
         if damage is not None:
             damage(path)
-        databases[name] = path
-    cases_root = root / "cases"
-    cases_root.mkdir()
-    with concurrent.futures.ThreadPoolExecutor(PARALLEL) as pool:
-        futures = {item.id: pool.submit(run_case, item, cases_root, databases) for item in CASES}
-        return {name: future.result() for name, future in futures.items()}
+        paths[name] = path
+    return paths
+
+
+@pytest.fixture(scope="module")
+def outcomes(tmp_path_factory, databases) -> dict[str, Outcome]:
+    """Every case of the table, run once."""
+    root = tmp_path_factory.mktemp("bad-inputs")
+    (root / "cases").mkdir()
+    return run_cases(CASES, root, databases)
 
 
 def test_the_table_is_large_and_covers_every_command():
@@ -455,3 +506,27 @@ def test_bad_input_is_one_line_and_changes_nothing(outcomes, item):
     assert outcome.stdout == "", shown
     assert outcome.tables_after == outcome.tables_before, f"the database changed\n{shown}"
     assert outcome.files_after == outcome.files_before, f"files changed\n{shown}"
+
+
+def console_script_sample() -> list[Case]:
+    """The first case of every command."""
+    firsts: dict[str, Case] = {}
+    for item in CASES:
+        firsts.setdefault(item.args[0], item)
+    return list(firsts.values())
+
+
+def test_the_console_script_answers_as_the_forked_processes(outcomes, databases, tmp_path):
+    """The forked processes stand for the installed `aectl`: on a sample, a case of every command,
+    the console script gives the same status, output and (un)changed database and files."""
+    sample = console_script_sample()
+    assert len(sample) >= 10
+    with concurrent.futures.ThreadPoolExecutor(PARALLEL) as pool:
+        scripts = list(pool.map(lambda item: run_console_script(item, tmp_path, databases), sample))
+    for item, script in zip(sample, scripts):
+        forked = outcomes[item.id]
+        assert script.returncode == forked.returncode, item.id
+        assert script.shown_stdout() == forked.shown_stdout(), item.id
+        assert script.shown_stderr() == forked.shown_stderr(), item.id
+        assert (script.tables_after == script.tables_before) == (forked.tables_after == forked.tables_before)
+        assert (script.files_after == script.files_before) == (forked.files_after == forked.files_before)

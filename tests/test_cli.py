@@ -62,10 +62,11 @@ def dump(url: str) -> dict:
 
 @pytest.fixture(scope="module")
 def finished_db(tmp_path_factory):
-    """A database whose tiny sweep (2 configs x 2 runs) was run by `aectl worker --procs 2`."""
+    """A database whose tiny sweep (2 configs x 2 runs) was run by `aectl worker --procs 2`. Its runs
+    train one at a time (no groups): a group would take all four jobs in the first process's claim."""
     tmp_path = tmp_path_factory.mktemp("cli")
     url = f"sqlite:///{tmp_path / 'cli.db'}"
-    created = aectl("sweep", "create", str(sweep_file(tmp_path)), db=url)
+    created = aectl("sweep", "create", str(sweep_file(tmp_path, steps=300)), "--group-width", "0", db=url)
     assert created.returncode == 0, created.stderr
     worker = aectl("worker", "--procs", "2", db=url)
     assert worker.returncode == 0, worker.stderr
@@ -85,8 +86,8 @@ def test_worker_runs_every_job_exactly_once(finished_db):
     assert len(jobs) == 4 and {(state, attempts) for _, state, attempts, _ in jobs} == {("done", 1)}
     assert len({w.split(":")[1] for *_, w in jobs}) == 2                 # two processes shared the work
     assert sorted(r.job_id for r in results) == sorted(j.id for j in jobs)  # one result per job
-    assert {(r.num_evals, r.steps) for r in results} == {(4, 60)}
-    assert evals == {j.id: 4 for j in jobs} and steps == {0, 20, 40, 60}
+    assert {(r.num_evals, r.steps) for r in results} == {(16, 300)}
+    assert evals == {j.id: 16 for j in jobs} and steps == set(range(0, 301, 20))
     provenance = json.loads(results[0].provenance)
     assert {"aectl", "torch", "numpy", "gymnasium", "mujoco", "python", "cpu", "hostname",
             "pid"} <= set(provenance)
