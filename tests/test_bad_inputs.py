@@ -440,11 +440,11 @@ def run_cases(items: list[Case], root: Path, databases: dict[str, Path]) -> dict
     codes = json.loads(done.stdout)
     outcomes = {}
     for item, code in zip(items, codes):
-        directory = directories[item.id]
+        directory, (tables_before, files_before) = directories[item.id], before[item.id]
         outcomes[item.id] = Outcome(code, (output / f"{item.id}.out").read_text(errors="replace"),
                                     (output / f"{item.id}.err").read_text(errors="replace"),
-                                    *before[item.id][:1], table_digests(directory / "aectl.db"),
-                                    before[item.id][1], directory_listing(directory), str(directory))
+                                    tables_before, table_digests(directory / "aectl.db"),
+                                    files_before, directory_listing(directory), str(directory))
     return outcomes
 
 
