@@ -10,7 +10,7 @@ cases.json: {"parallel": N, "cases": [{"args": [...], "cwd": "...", "env": {...}
 "out": "...", "err": "..."}, ...]}; outcomes.json: one exit status per case, in order. The output
 files must lie outside the case's directory (the callers check that nothing in it changes).
 
-Used by tests/test_bad_inputs.py, whose table of ~150 command lines took minutes of imports as
+Used by tests/test_bad_inputs.py, whose table of ~200 command lines took minutes of imports as
 separate console-script processes; tests/test_bad_inputs.py also checks that the console script
 itself answers a sample of them exactly as these children do.
 """
@@ -23,7 +23,8 @@ import os
 import sys
 
 # What the commands import when they run: imported once here so that no child imports them.
-WARM_UP = ("torch", "numpy", "sqlalchemy", "pandas", "matplotlib.pyplot", "agents", "aectl.sweeps",
+# (The agents come with agents.registry._load_all, below.)
+WARM_UP = ("torch", "numpy", "sqlalchemy", "pandas", "matplotlib.pyplot", "aectl.sweeps",
            "aectl.config", "aectl.db", "aectl.queue", "aectl.worker", "aectl.reports", "aectl.api")
 
 
