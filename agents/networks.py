@@ -63,6 +63,13 @@ def output_layer(in_dim: int, out_dim: int) -> nn.Linear:
 MEAN_INITS = ("hidden", "small")
 
 
+def check_init(name: str, value: str) -> None:
+    """Refuse an initialiser that is not one of MEAN_INITS, naming the parameter that gave it
+    (parameter parsing refuses one first; this guards the networks built directly)."""
+    if value not in MEAN_INITS:
+        raise ValueError(f"{name} must be one of {', '.join(MEAN_INITS)}, got {value!r}")
+
+
 def init_means(out: nn.Linear, rows: int, mean_init: str) -> None:
     """Initialise the first ``rows`` outputs of a policy's output layer, its means.
 
@@ -73,8 +80,7 @@ def init_means(out: nn.Linear, rows: int, mean_init: str) -> None:
     draws nothing of its own: the layer and the random stream after it are those of an output layer
     without means.
     """
-    if mean_init not in MEAN_INITS:
-        raise ValueError(f"mean_init must be one of {', '.join(MEAN_INITS)}, got {mean_init!r}")
+    check_init("mean_init", mean_init)
     if mean_init == "hidden":
         variance_scaling_(out.weight[:rows], out.bias[:rows])
 

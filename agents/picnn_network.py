@@ -35,7 +35,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from agents.networks import HIDDEN, MEAN_INITS, OUTPUT_INIT, StateLayer
+from agents.networks import HIDDEN, OUTPUT_INIT, StateLayer, check_init
 
 PICNN_INIT_HELP = ("the layers into the convex output f: 'hidden' initialiser (the original's: each run's "
                    "first maximiser at its own place in the box) or 'small' +-3e-3 (at the centre)")
@@ -70,8 +70,7 @@ class PICNNHead(nn.Module):
     def __init__(self, obs_dim: int, feature_dim: int, low: torch.Tensor, high: torch.Tensor,
                  hidden: int = HIDDEN, output_init: str = "hidden"):
         super().__init__()
-        if output_init not in MEAN_INITS:
-            raise ValueError(f"output_init must be one of {', '.join(MEAN_INITS)}, got {output_init!r}")
+        check_init("output_init", output_init)
         small = output_init == "small"
         d = low.numel()
         self.register_buffer("low", low.clone())

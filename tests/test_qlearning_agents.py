@@ -248,6 +248,8 @@ def test_picnn_first_maximiser_starts_anywhere_or_at_the_centre():
     assert expert.u2_out.bias.abs().max() <= 3e-3 and expert.y2.weight.abs().max() <= 3e-3
     with pytest.raises(ParamError, match="picnn_init"):
         build_agent(PICNNAgent, spaces.Box(-1, 1, shape=(1,)), box, picnn_init="wide")
+    with pytest.raises(ValueError, match="output_init must be one of hidden, small"):
+        PICNN(1, torch.tensor([-2.0]), torch.tensor([2.0]), output_init="wide")
 
 
 # -- Soft Q-learning ---------------------------------------------------------------------------------
