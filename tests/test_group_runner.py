@@ -192,6 +192,35 @@ def test_a_diverging_member_ends_as_diverged_and_changes_nothing_for_the_others(
     assert not results[0][0].diverged and results[0][0].eval_steps[-1] == 60
 
 
+ONE_OF_EACH_AGENT = [ddpg, sac, ae, ae_plus, ac, ac_mean, sql, qt_opt, picnn, naf, wire_fitting,
+                     greedy_ac, optimal_q]
+
+
+@pytest.mark.parametrize("build", ONE_OF_EACH_AGENT, ids=lambda build: build.__name__)
+def test_a_member_that_diverges_mid_run_ends_there_and_its_group_goes_on(build):
+    """Every network of member 1 turns NaN at step 25 (as a run that diverges): it ends as
+    diverged, its slot goes on being computed (a mixture policy's NaN weights must not stop the
+    group's sampling), and the others' numbers are those of a group without it."""
+    members = [([build(1e-3)], 0), ([build(1e-3)], 1), ([build(1e-4)], 2)]
+    with GroupRun(members) as group:
+        for run in group.runs:
+            run.begin()
+        for _ in range(25):
+            group.step()
+        with torch.no_grad():
+            for name in group.stack.trained_stacks:
+                stack = getattr(group.stack, name)
+                if isinstance(stack, StackedParameters):
+                    for tensor in stack.all():
+                        tensor[1] = math.nan
+        results = group.train()
+    assert results[1][0].diverged and results[1][0].eval_steps[-1] <= 30
+    assert not results[0][0].diverged and results[0][0].eval_steps[-1] == 60
+    undisturbed = run_group([members[0], members[2]])
+    assert curves(results)[0] == curves(undisturbed)[0]
+    assert curves(results)[2] == curves(undisturbed)[1]
+
+
 @pytest.mark.parametrize("build", [ddpg, sac, ae_plus, ae_picnn, ac, sql, qt_opt, picnn, naf,
                                    wire_fitting, greedy_ac],
                          ids=lambda build: build.__name__)

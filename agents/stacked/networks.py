@@ -123,9 +123,12 @@ def bootstrapped_values(batch: Batch, generators: Sequence[torch.Generator], dis
 def sample(policy: GaussianMixture, n: int, generators: Sequence[torch.Generator]) -> torch.Tensor:
     """n actions per state from every member's mixture (weights [S, B, K]), [S, B, n, D], clipped
     to the box. Each member draws its components, then its noise, from its own generator, as
-    ``GaussianMixture.sample`` draws them from torch's."""
-    components = torch.stack([torch.multinomial(weights, n, replacement=True, generator=g)
-                              for weights, g in zip(policy.weights, generators)])
+    ``GaussianMixture.sample`` draws them from torch's. A diverged member's weights (not finite)
+    are drawn from as if equal: its slot is still computed and ignored, and ``torch.multinomial``
+    would refuse them and stop the whole group."""
+    weights = torch.where(policy.weights.isfinite(), policy.weights, 1.0)
+    components = torch.stack([torch.multinomial(member, n, replacement=True, generator=g)
+                              for member, g in zip(weights, generators)])
     batch, dim = policy.weights.shape[1], policy.means.shape[-1]
     noise = member_draws(torch.randn, generators, batch, n, dim)
     index = components.unsqueeze(-1).expand(-1, -1, -1, dim)
