@@ -74,6 +74,11 @@ class Evaluator:
             raise Diverged("non-finite evaluation return")
         return float(returns.mean()), float(returns.std())
 
+    def action_generator(self) -> torch.Generator:
+        """A generator at this evaluator's action stream, for a sampled evaluation drawn outside
+        it (a group's, aectl/group_evaluation.py), whose state ``action_rng`` then takes back."""
+        return torch.Generator().set_state(self.action_rng)
+
     def state_dict(self) -> dict:
         # Every evaluation starts with a reset, so the episodes' generators are all that carries over.
         return {"seeds": list(self.seeds), "rngs": self.episodes.generator_states(),

@@ -4,11 +4,14 @@ A single run's evaluator steps its ``eval_episodes`` episodes together (aectl/ev
 the episodes of all members due at a step are stepped together: one set of batched episodes
 (envs/batched_episodes.py) as long as all of theirs, holding each member's own episode generators
 and seeds in its slice, and acting through the stacked agent on [members, episodes, obs] at once.
-Each member's returns, generator states and recorded results are those its own evaluator would
-give with the same actions; the actions are the stacked network's, which is how the group trains
-too. Where this does not apply (episodes that gymnasium steps, a policy that samples), the caller
-evaluates the configuration with its run's own agent and evaluator. Which way a configuration is
-evaluated depends on the configuration alone, so its numbers do not depend on its group.
+A policy evaluated by a sampled action (Actor-Critic, Soft Actor-Critic, Soft Q-learning) draws
+from each member's own evaluation generator, in the shapes its own evaluator draws, and the
+generator goes back to that evaluator after: each member's returns, generator states and recorded
+results are those its own evaluator would give with the same actions; the actions are the stacked
+network's, which is how the group trains too. Where this does not apply (episodes that gymnasium
+steps, an evaluation that searches from random starts), the caller evaluates the configuration
+with its run's own agent and evaluator. Which way a configuration is evaluated depends on the
+configuration alone, so its numbers do not depend on its group.
 """
 
 from __future__ import annotations
@@ -26,11 +29,12 @@ from envs.episodes import SeededEpisodes
 
 def evaluated_together(runs: Sequence[Run], stack) -> list[tuple[int, Evaluated]]:
     """The (run index, configuration) pairs whose evaluation the stack computes: every live
-    configuration evaluated by a deterministic policy in batched episodes. Which way a
-    configuration is evaluated depends on it alone, never on its group or its variants."""
+    configuration evaluated in batched episodes by a deterministic policy or by a sampled action.
+    Which way a configuration is evaluated depends on it alone, never on its group or its variants."""
+    def in_stack(params) -> bool:
+        return stack.evaluates_deterministically(params) or stack.evaluates_by_sampling(params)
     return [(k, member) for k, run in enumerate(runs) for member in run.evaluations.live()
-            if stack.evaluates_deterministically(member.params)
-            and isinstance(member.evaluate.episodes, SeededEpisodes)]
+            if in_stack(member.params) and isinstance(member.evaluate.episodes, SeededEpisodes)]
 
 
 def evaluate_together(pairs: Sequence[tuple[int, Evaluated]], slots: Sequence[int], stack, width: int,
@@ -49,17 +53,31 @@ def evaluate_together(pairs: Sequence[tuple[int, Evaluated]], slots: Sequence[in
         together.generators[k * n:(k + 1) * n] = episodes[k].generators
         seeds += member.evaluate.seeds
         member.evaluate.seeds = [None] * n
+    sampled = [stack.evaluates_by_sampling(member.params) for member in members]
+    # A sampling member's evaluation generator; the other slots of a pass draw from a throwaway one.
+    action_generators = [member.evaluate.action_generator() if samples else None
+                         for member, samples in zip(members, sampled)]
+    throwaway = torch.Generator()
     non_finite = np.zeros(len(members), dtype=bool)
 
     def act(obs: np.ndarray) -> np.ndarray:
         # One stacked forward per batch of evaluation episodes: each configuration's rows go to its
-        # run's slot (two configurations of one run take two passes, one slot each).
+        # run's slot (two configurations of one run take two passes, one slot each; deterministic
+        # and sampled configurations take a pass each).
         by_member = torch.from_numpy(obs).reshape(len(members), n, -1)
         actions = np.zeros((len(members), n, stack.action_dim), dtype=np.float32)
-        for rows in _distinct_places(places):
+        for rows in _passes(places, sampled):
+            slots = [places[k] for k in rows]
             padded = by_member.new_zeros((width, *by_member.shape[1:]))
-            padded[[places[k] for k in rows]] = by_member[rows]
-            actions[rows] = stack.evaluation_actions(padded)[[places[k] for k in rows]].numpy()
+            padded[slots] = by_member[rows]
+            if sampled[rows[0]]:
+                generators = [throwaway] * width
+                for k, slot in zip(rows, slots):
+                    generators[slot] = cast(torch.Generator, action_generators[k])
+                computed = stack.sampled_evaluation_actions(padded, generators)
+            else:
+                computed = stack.evaluation_actions(padded)
+            actions[rows] = computed[slots].numpy()
         bad = ~np.isfinite(actions).reshape(len(members), -1).all(axis=1)
         non_finite[:] |= bad
         actions[bad] = 0.0   # a member whose policy diverged: its episodes go on, its result is void
@@ -68,6 +86,9 @@ def evaluate_together(pairs: Sequence[tuple[int, Evaluated]], slots: Sequence[in
     returns = together.run(act, seeds).reshape(len(members), n)
     for k, (run_index, member) in enumerate(pairs):
         episodes[k].generators[:] = together.generators[k * n:(k + 1) * n]
+        action_generator = action_generators[k]
+        if action_generator is not None:
+            member.evaluate.action_rng = action_generator.get_state()
         if non_finite[k] or not np.isfinite(returns[k]).all():
             member.result.diverged = True
             continue
@@ -76,12 +97,13 @@ def evaluate_together(pairs: Sequence[tuple[int, Evaluated]], slots: Sequence[in
         member.result.eval_stds.append(float(returns[k].std()))
 
 
-def _distinct_places(places: Sequence[int]) -> list[list[int]]:
-    """Indices of ``places`` split into passes in which no slot appears twice."""
+def _passes(places: Sequence[int], sampled: Sequence[bool]) -> list[list[int]]:
+    """Indices of ``places`` split into passes in which no slot appears twice and every
+    configuration is evaluated the same way (``sampled`` or not)."""
     passes: list[list[int]] = []
     for k, place in enumerate(places):
         for rows in passes:
-            if all(places[j] != place for j in rows):
+            if sampled[rows[0]] == sampled[k] and all(places[j] != place for j in rows):
                 rows.append(k)
                 break
         else:

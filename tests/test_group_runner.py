@@ -221,6 +221,34 @@ def test_a_member_that_diverges_mid_run_ends_there_and_its_group_goes_on(build):
     assert curves(results)[2] == curves(undisturbed)[1]
 
 
+@pytest.mark.parametrize("build", [sac, ac, sql, sql_pendulum], ids=lambda build: build.__name__)
+def test_a_sampled_evaluation_in_the_stack_draws_what_each_members_own_evaluator_draws(build):
+    """Evaluated by a sampled action, each member's actions through the stack are those its own
+    agent gives with its evaluation generator (up to the batched products' rounding), and the
+    generator moves exactly as it would have: the draws are the member's own."""
+    members = [([build(1e-3)], 0), ([build(1e-2)], 1)]
+    with GroupRun(members) as group:
+        for run in group.runs:
+            run.begin()
+        for _ in range(40):   # trained a little, so that the two policies differ
+            group.step()
+        params = [run.evaluations.members[0].params for run in group.runs]
+        assert all(group.stack.evaluates_by_sampling(p) and not group.stack.evaluates_deterministically(p)
+                   for p in params)
+        torch.manual_seed(3)
+        obs = torch.randn(group.width, 10, group.runs[0].agent.obs_dim)
+        generators = [torch.Generator().manual_seed(100 + slot) for slot in range(group.width)]
+        stacked = group.stack.sampled_evaluation_actions(obs, generators)
+        for i, run in enumerate(group.runs):
+            group.stack.write_policy(i)
+            torch.manual_seed(100 + i)
+            with run.agent.evaluating_as(params[i]):
+                alone = run.agent.evaluation_action(obs[i])
+            assert torch.equal(generators[i].get_state(), torch.get_rng_state())
+            assert torch.allclose(stacked[i], alone, atol=1e-5)
+        assert not torch.allclose(stacked[0], stacked[1], atol=1e-3)
+
+
 @pytest.mark.parametrize("build", [ddpg, sac, ae_plus, ae_picnn, ac, sql, qt_opt, picnn, naf,
                                    wire_fitting, greedy_ac],
                          ids=lambda build: build.__name__)

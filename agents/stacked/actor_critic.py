@@ -8,8 +8,8 @@
         soft-update Q_target
 
 Each member draws its components and noise from its own torch generator, in the shapes and order
-its single run draws them. An evaluation by the heaviest component's mean is the stack's; one by
-a sampled action is its run's own agent's.
+its single run draws them. The stack evaluates both ways: by the heaviest component's mean, or by
+a sampled action drawn from each member's evaluation generator as its run's evaluator draws it.
 """
 
 from __future__ import annotations
@@ -50,9 +50,11 @@ class StackedActorCritic(StackedAgent):
 
     @staticmethod
     def evaluates_deterministically(params) -> bool:
-        """Evaluated by the heaviest component's mean, which the stack computes (a sampled
-        evaluation action is its run's evaluator's to draw)."""
         return params.eval_action == "mean"
+
+    @staticmethod
+    def evaluates_by_sampling(params) -> bool:
+        return params.eval_action == "sample"
 
     # -- the networks, every member at once: inputs [S, B, ...] ------------------------------------
     def outputs(self, obs: torch.Tensor) -> torch.Tensor:
@@ -77,6 +79,13 @@ class StackedActorCritic(StackedAgent):
     def evaluation_actions(self, obs: torch.Tensor) -> torch.Tensor:
         """The heaviest component's mean of every member (only for ``eval_action = "mean"``)."""
         return networks.greedy(self.head, self.outputs(obs))
+
+    @torch.no_grad()
+    def sampled_evaluation_actions(self, obs: torch.Tensor, generators: Sequence[torch.Generator]
+                                   ) -> torch.Tensor:
+        """One sampled action per state of every member, [S, n, D], from observations [S, n, obs_dim]
+        and each slot's evaluation generator (only for ``eval_action = "sample"``)."""
+        return networks.sample(self.policy(obs), 1, generators)[:, :, 0]
 
     # -- learning ----------------------------------------------------------------------------------
     def update(self, batch: Batch, record: bool = False) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:

@@ -19,6 +19,13 @@ class StackedAgent:
     policy_stacks: ClassVar[tuple[str, ...]] = ()
     trained_stacks: ClassVar[tuple[str, ...]] = ()
 
+    @staticmethod
+    def evaluates_by_sampling(params) -> bool:
+        """Whether the stack evaluates this configuration by a sampled action, drawn from each
+        member's evaluation generator (``sampled_evaluation_actions``); an agent whose policy samples
+        says so, every other evaluates deterministically or with its run's own agent."""
+        return False
+
     def write_policy(self, member: int) -> None:
         """Member ``member``'s current policy into its agent (enough to evaluate it)."""
         self._write(member, self.policy_stacks)

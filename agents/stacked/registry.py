@@ -41,14 +41,19 @@ def per_member_params(agent_key: str) -> tuple[str, ...]:
     return stacked_class.per_member if stacked_class is not None else ()
 
 
+def stacked_class(agent_key: str) -> type:
+    """The stacked agent class of an agent key."""
+    classes = _classes()
+    if agent_key not in classes:
+        raise ValueError(f"the group engine does not stack {agent_key!r} yet "
+                         f"(it stacks {', '.join(classes)})")
+    return classes[agent_key]
+
+
 def stacked_agent(members: Sequence[Agent], generators: Sequence[torch.Generator]):
     """The stacked form of ``members``, agents of one key whose networks have the same shapes;
     ``generators``: each member's torch generator, for the agents that draw from torch."""
     keys = {member.key for member in members}
     if len(keys) != 1:
         raise ValueError(f"a group holds agents of one kind, got {', '.join(sorted(keys))}")
-    key = keys.pop()
-    classes = _classes()
-    if key not in classes:
-        raise ValueError(f"the group engine does not stack {key!r} yet (it stacks {', '.join(classes)})")
-    return classes[key](list(members), list(generators))
+    return stacked_class(keys.pop())(list(members), list(generators))

@@ -9,7 +9,8 @@
         soft-update V_target
 
 Each member's noise is drawn from its own torch generator, in the shapes and order its single run
-draws them, so a member takes its single run's noise.
+draws them, so a member takes its single run's noise. The stack evaluates both ways: by the
+squashed mean, or by a sampled action whose noise comes from each member's evaluation generator.
 """
 
 from __future__ import annotations
@@ -53,9 +54,11 @@ class StackedSoftActorCritic(StackedAgent):
 
     @staticmethod
     def evaluates_deterministically(params) -> bool:
-        """Evaluated by the squashed mean, which the stack computes (a sampled evaluation action
-        is its run's evaluator's to draw)."""
         return params.eval_action == "mean"
+
+    @staticmethod
+    def evaluates_by_sampling(params) -> bool:
+        return params.eval_action == "sample"
 
     # -- the networks, every member at once: inputs [S, B, ...] ------------------------------------
     def mean_and_log_std(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -63,9 +66,11 @@ class StackedSoftActorCritic(StackedAgent):
         hidden = F.relu(linear(F.relu(linear(obs, p, "state.fc")), p, "hidden"))
         return linear(hidden, p, "mean"), self.params.log_std_scale * torch.tanh(linear(hidden, p, "log_std"))
 
-    def noise(self, rows: int) -> torch.Tensor:
-        """Standard normal noise [S, rows, D], each member's from its own generator."""
-        return member_draws(torch.randn, self.generators, rows, self.action_dim)
+    def noise(self, rows: int, generators: Sequence[torch.Generator] | None = None) -> torch.Tensor:
+        """Standard normal noise [S, rows, D], each member's from its own generator (or from its
+        slot of ``generators``)."""
+        return member_draws(torch.randn, self.generators if generators is None else generators,
+                            rows, self.action_dim)
 
     def rsample(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         mean, log_std = self.mean_and_log_std(obs)
@@ -95,6 +100,15 @@ class StackedSoftActorCritic(StackedAgent):
     def evaluation_actions(self, obs: torch.Tensor) -> torch.Tensor:
         """The squashed mean of every member (only for ``eval_action = "mean"``)."""
         return squash_to_box(self.mean_and_log_std(obs)[0], self.center, self.half_range)
+
+    @torch.no_grad()
+    def sampled_evaluation_actions(self, obs: torch.Tensor, generators: Sequence[torch.Generator]
+                                   ) -> torch.Tensor:
+        """One sampled action per state of every member, [S, n, D], from observations [S, n, obs_dim]
+        and each slot's evaluation generator (only for ``eval_action = "sample"``)."""
+        mean, log_std = self.mean_and_log_std(obs)
+        return squash_to_box(mean + log_std.exp() * self.noise(obs.shape[1], generators),
+                             self.center, self.half_range)
 
     # -- learning ----------------------------------------------------------------------------------
     def update(self, batch: Batch, record: bool = False) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:

@@ -8,7 +8,8 @@
         soft-update Q_target
 
 Each member's uniform actions and sampler noise come from its own torch generator, in the shapes
-and order its single run draws them. The evaluation samples, so each member's run evaluates it.
+and order its single run draws them. The evaluation samples one sampler output per state, its
+noise from each member's evaluation generator, as the member's own evaluator draws it.
 """
 
 from __future__ import annotations
@@ -51,7 +52,11 @@ class StackedSoftQLearning(StackedAgent):
 
     @staticmethod
     def evaluates_deterministically(params) -> bool:
-        return False   # the evaluation samples: each member's run draws it
+        return False   # the evaluation samples: sampled_evaluation_actions
+
+    @staticmethod
+    def evaluates_by_sampling(params) -> bool:
+        return True
 
     # -- the networks, every member at once: inputs [S, B, ...] or [S, B, N, ...] ------------------
     @staticmethod
@@ -77,6 +82,13 @@ class StackedSoftQLearning(StackedAgent):
         states = torch.from_numpy(obs).unsqueeze(1)
         actions = self.squash(states, member_draws(torch.randn, self.generators, 1, self.action_dim))[:, 0]
         return np.stack([member.with_ou_noise(action) for member, action in zip(self.members, actions)])
+
+    @torch.no_grad()
+    def sampled_evaluation_actions(self, obs: torch.Tensor, generators: Sequence[torch.Generator]
+                                   ) -> torch.Tensor:
+        """One sampler output per state of every member, [S, n, D], from observations [S, n, obs_dim]
+        and each slot's evaluation generator."""
+        return self.squash(obs, member_draws(torch.randn, generators, obs.shape[1], self.action_dim))
 
     # -- learning ----------------------------------------------------------------------------------
     def update(self, batch: Batch, record: bool = False) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:

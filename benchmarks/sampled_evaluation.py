@@ -1,0 +1,86 @@
+"""A group's evaluation by a sampled action: in the stack against member by member, side by side.
+
+    python benchmarks/sampled_evaluation.py                         # SAC and AC on Pendulum, SAC on Bimodal
+    python benchmarks/sampled_evaluation.py --runs sql:Bimodal:750 --rounds 5
+
+Each ``agent:env:steps`` trains one group of 8 runs (learning rates 1e-4 to 5e-3, seeds 0-7) with
+the protocol's evaluations (Pendulum every 100 steps, Bimodal every 5), twice per round: once
+evaluating each member's sampled actions member by member, through its run's own agent (the path
+before the stacked one, restored by switching the stack's ``evaluates_by_sampling`` off), and once
+through the stack. The rounds are interleaved in this process on one torch thread, so that a busy
+machine slows both alike, after one short untimed group each way. Printed: the median time of
+each, the median of the rounds' ratios, the largest difference between the two ways' evaluation
+means (the batched products' rounding, amplified by Pendulum's dynamics) and the load average.
+"""
+
+from __future__ import annotations
+
+from _standalone import sibling  # noqa: F401  first: imports the project's packages, not this folder's files
+
+import argparse
+import contextlib
+import os
+import statistics
+import time
+
+import torch
+
+from aectl.config import RunConfig
+from aectl.group_runner import run_group
+from agents.stacked.registry import stacked_class
+
+LEARNING_RATES = (1e-3, 5e-4, 1e-4, 5e-3, 1e-3, 5e-4, 1e-4, 5e-3)
+
+
+@contextlib.contextmanager
+def member_by_member(agent: str):
+    """The stacked agent of ``agent`` leaves every sampled evaluation to its members' runs."""
+    cls = stacked_class(agent)
+    own = cls.__dict__["evaluates_by_sampling"]
+    cls.evaluates_by_sampling = staticmethod(lambda params: False)
+    try:
+        yield
+    finally:
+        cls.evaluates_by_sampling = own
+
+
+def timed_group(agent: str, env: str, steps: int) -> tuple[float, list]:
+    configs = [RunConfig.build(agent, env, params={"actor_lr": lr}, protocol={"train_steps": steps})
+               for lr in LEARNING_RATES]
+    started = time.perf_counter()
+    results = run_group([([config], seed) for seed, config in enumerate(configs)])
+    return time.perf_counter() - started, results
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--runs", nargs="+", help="agent:env:steps, each a group of 8",
+                        default=["sac:Pendulum:1000", "ac:Pendulum:1000", "sac:Bimodal:750"])
+    parser.add_argument("--rounds", type=int, default=3)
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    for spec in args.runs:
+        agent, env, steps = spec.split(":")
+        before, after, ratios, difference = [], [], [], 0.0
+        with member_by_member(agent):   # warm-up: a process's first group pays one-time costs
+            timed_group(agent, env, 40)
+        timed_group(agent, env, 40)
+        for _ in range(args.rounds):
+            with member_by_member(agent):
+                old, old_results = timed_group(agent, env, int(steps))
+            new, new_results = timed_group(agent, env, int(steps))
+            before.append(old)
+            after.append(new)
+            ratios.append(old / new)
+            difference = max(difference, *(abs(a - b) for o, n in zip(old_results, new_results)
+                                           for a, b in zip(o[0].eval_means, n[0].eval_means)))
+        print(f"{agent} on {env}, {steps} steps, group of 8: "
+              f"member by member {statistics.median(before):.1f} s, "
+              f"stacked {statistics.median(after):.1f} s, "
+              f"ratio {statistics.median(ratios):.2f} "
+              f"({', '.join(f'{r:.2f}' for r in ratios)}); largest evaluation difference {difference:.2g}; "
+              f"load average {os.getloadavg()[0]:.1f}", flush=True)
+
+
+if __name__ == "__main__":
+    main()
