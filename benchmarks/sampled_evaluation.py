@@ -1,16 +1,18 @@
-"""A group's evaluation by a sampled action: in the stack against member by member, side by side.
+"""A group's evaluation by a sampled action or a search from random starts: in the stack against
+member by member, side by side.
 
-    python benchmarks/sampled_evaluation.py                         # SAC and AC on Pendulum, SAC on Bimodal
+    python benchmarks/sampled_evaluation.py              # SAC and AC on Pendulum, SAC on Bimodal
     python benchmarks/sampled_evaluation.py --runs sql:Bimodal:750 --rounds 5
+    python benchmarks/sampled_evaluation.py --runs qt_opt:Pendulum:1000 picnn:Pendulum:300
 
 Each ``agent:env:steps`` trains one group of 8 runs (learning rates 1e-4 to 5e-3, seeds 0-7) with
 the protocol's evaluations (Pendulum every 100 steps, Bimodal every 5), twice per round: once
-evaluating each member's sampled actions member by member, through its run's own agent (the path
-before the stacked one, restored by switching the stack's ``evaluates_by_sampling`` off), and once
-through the stack. The rounds are interleaved in this process on one torch thread, so that a busy
-machine slows both alike, after one short untimed group each way. Printed: the median time of
-each, the median of the rounds' ratios, the largest difference between the two ways' evaluation
-means (the batched products' rounding, amplified by Pendulum's dynamics) and the load average.
+evaluating member by member, through each run's own agent (the path before the stacked one,
+restored by switching the stack's ``evaluates_by_sampling`` off), and once through the stack. The
+rounds are interleaved in this process on one torch thread, so that a busy machine slows both
+alike, after one short untimed group each way. Printed: the median time of each, the median of
+the rounds' ratios, the largest difference between the two ways' evaluation means (the batched
+products' rounding, amplified by Pendulum's dynamics) and the load average.
 """
 
 from __future__ import annotations
@@ -27,7 +29,7 @@ import torch
 
 from aectl.config import RunConfig
 from aectl.group_runner import run_group
-from agents.stacked.registry import stacked_class
+from agents.stacked.registry import per_member_params, stacked_class
 
 LEARNING_RATES = (1e-3, 5e-4, 1e-4, 5e-3, 1e-3, 5e-4, 1e-4, 5e-3)
 
@@ -37,15 +39,16 @@ def member_by_member(agent: str):
     """The stacked agent of ``agent`` leaves every sampled evaluation to its members' runs."""
     cls = stacked_class(agent)
     own = cls.__dict__["evaluates_by_sampling"]
-    cls.evaluates_by_sampling = staticmethod(lambda params: False)
+    setattr(cls, "evaluates_by_sampling", staticmethod(lambda params: False))
     try:
         yield
     finally:
-        cls.evaluates_by_sampling = own
+        setattr(cls, "evaluates_by_sampling", own)
 
 
 def timed_group(agent: str, env: str, steps: int) -> tuple[float, list]:
-    configs = [RunConfig.build(agent, env, params={"actor_lr": lr}, protocol={"train_steps": steps})
+    rate = per_member_params(agent)[0]   # the actor's, or the action-value's for Q-learning agents
+    configs = [RunConfig.build(agent, env, params={rate: lr}, protocol={"train_steps": steps})
                for lr in LEARNING_RATES]
     started = time.perf_counter()
     results = run_group([([config], seed) for seed, config in enumerate(configs)])

@@ -221,11 +221,15 @@ def test_a_member_that_diverges_mid_run_ends_there_and_its_group_goes_on(build):
     assert curves(results)[2] == curves(undisturbed)[1]
 
 
-@pytest.mark.parametrize("build", [sac, ac, sql, sql_pendulum], ids=lambda build: build.__name__)
+EVALUATED_WITH_DRAWS = [sac, ac, sql, sql_pendulum, qt_opt, qt_opt_pendulum, picnn, picnn_pendulum]
+
+
+@pytest.mark.parametrize("build", EVALUATED_WITH_DRAWS, ids=lambda build: build.__name__)
 def test_a_sampled_evaluation_in_the_stack_draws_what_each_members_own_evaluator_draws(build):
-    """Evaluated by a sampled action, each member's actions through the stack are those its own
-    agent gives with its evaluation generator (up to the batched products' rounding), and the
-    generator moves exactly as it would have: the draws are the member's own."""
+    """Evaluated by a sampled action or a search from random starts, each member's actions through
+    the stack are those its own agent gives with its evaluation generator (up to the batched
+    products' rounding), and the generator moves exactly as it would have: the draws are the
+    member's own."""
     members = [([build(1e-3)], 0), ([build(1e-2)], 1)]
     with GroupRun(members) as group:
         for run in group.runs:

@@ -21,9 +21,10 @@ class StackedAgent:
 
     @staticmethod
     def evaluates_by_sampling(params) -> bool:
-        """Whether the stack evaluates this configuration by a sampled action, drawn from each
-        member's evaluation generator (``sampled_evaluation_actions``); an agent whose policy samples
-        says so, every other evaluates deterministically or with its run's own agent."""
+        """Whether the stack evaluates this configuration with random draws (a sampled action, or a
+        search from random starts), each member's from its own evaluation generator
+        (``sampled_evaluation_actions``); an agent whose evaluation draws says so, every other
+        evaluates deterministically or with its run's own agent."""
         return False
 
     def write_policy(self, member: int) -> None:

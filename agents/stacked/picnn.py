@@ -9,7 +9,7 @@
 argmax is bundle entropy from a uniformly random action, run for the S x B states of the group
 as for S x B states of one run: each state's cuts and model are its own. Each member's starts
 come from its own torch generator; the target's search follows ``bootstrapped_values``. The
-evaluation searches from random starts, so each member's run evaluates it.
+evaluation's starts come from each member's evaluation generator, as its own evaluator's.
 """
 
 from __future__ import annotations
@@ -48,7 +48,11 @@ class StackedPICNN(StackedAgent):
 
     @staticmethod
     def evaluates_deterministically(params) -> bool:
-        return False   # bundle entropy starts at a random action: each member's run evaluates it
+        return False   # bundle entropy starts at a random action: sampled_evaluation_actions
+
+    @staticmethod
+    def evaluates_by_sampling(params) -> bool:
+        return True
 
     # -- the network, every member at once: inputs [S, B, ...] -------------------------------------
     def q_value(self, p: StackedParameters, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
@@ -76,6 +80,13 @@ class StackedPICNN(StackedAgent):
         """One exploratory action per member, from observations [S, obs_dim]."""
         greedy = self.argmax(self.q, torch.from_numpy(obs).unsqueeze(1), self.generators)[:, 0]
         return np.stack([member.with_ou_noise(action) for member, action in zip(self.members, greedy)])
+
+    @torch.no_grad()
+    def sampled_evaluation_actions(self, obs: torch.Tensor, generators: Sequence[torch.Generator]
+                                   ) -> torch.Tensor:
+        """argmax(Q, s) at every state of every member, [S, n, D], from observations [S, n, obs_dim],
+        each member's starts drawn from its slot of ``generators``."""
+        return self.argmax(self.q, obs, generators)
 
     # -- learning ----------------------------------------------------------------------------------
     def update(self, batch: Batch, record: bool = False) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:

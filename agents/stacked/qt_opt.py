@@ -11,7 +11,7 @@ fitted to them by EM for each of the S x B states, the next N actions drawn from
 draws from its own torch generator, in the shapes and order its single run draws them, with one
 exception: the target's search runs on a member's whole batch whenever any of its transitions
 bootstraps (its single run searches at the bootstrapping rows only; ``bootstrapped_values``).
-The evaluation searches, so each member's run evaluates it.
+The evaluation's search draws from each member's evaluation generator, as its own evaluator's.
 """
 
 from __future__ import annotations
@@ -53,7 +53,11 @@ class StackedQTOpt(StackedAgent):
 
     @staticmethod
     def evaluates_deterministically(params) -> bool:
-        return False   # the evaluation searches by CEM, which samples: each member's run evaluates it
+        return False   # the evaluation searches by CEM, which samples: sampled_evaluation_actions
+
+    @staticmethod
+    def evaluates_by_sampling(params) -> bool:
+        return True
 
     # -- the network, every member at once: inputs [S, B, ...] -------------------------------------
     def q_of_actions(self, p: StackedParameters, obs: torch.Tensor) -> Callable[[torch.Tensor], torch.Tensor]:
@@ -97,6 +101,13 @@ class StackedQTOpt(StackedAgent):
             greedy = self.heaviest_mean(mixture)[:, 0]
             return np.stack([member.with_ou_noise(action) for member, action in zip(self.members, greedy)])
         return networks.sample(mixture, 1, self.generators)[:, 0, 0].numpy()
+
+    @torch.no_grad()
+    def sampled_evaluation_actions(self, obs: torch.Tensor, generators: Sequence[torch.Generator]
+                                   ) -> torch.Tensor:
+        """The CEM argmax at every state of every member, [S, n, D], from observations
+        [S, n, obs_dim], each member's search drawn from its slot of ``generators``."""
+        return self.heaviest_mean(self.search(obs, generators))
 
     # -- learning ----------------------------------------------------------------------------------
     def update(self, batch: Batch, record: bool = False) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:

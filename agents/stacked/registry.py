@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
-from typing import Sequence
+from typing import Callable, Sequence
 
 import torch
 
 from agents.base import Agent
+from agents.stacked.base import StackedAgent
 
 
 def _classes() -> dict:
@@ -41,7 +42,7 @@ def per_member_params(agent_key: str) -> tuple[str, ...]:
     return stacked_class.per_member if stacked_class is not None else ()
 
 
-def stacked_class(agent_key: str) -> type:
+def stacked_class(agent_key: str) -> type[StackedAgent]:
     """The stacked agent class of an agent key."""
     classes = _classes()
     if agent_key not in classes:
@@ -56,4 +57,5 @@ def stacked_agent(members: Sequence[Agent], generators: Sequence[torch.Generator
     keys = {member.key for member in members}
     if len(keys) != 1:
         raise ValueError(f"a group holds agents of one kind, got {', '.join(sorted(keys))}")
-    return stacked_class(keys.pop())(list(members), list(generators))
+    build: Callable[..., StackedAgent] = stacked_class(keys.pop())   # each class: (members, generators)
+    return build(list(members), list(generators))
