@@ -4,13 +4,14 @@ A single run's evaluator steps its ``eval_episodes`` episodes together (aectl/ev
 the episodes of all members due at a step are stepped together: one set of batched episodes
 (envs/batched_episodes.py) as long as all of theirs, holding each member's own episode generators
 and seeds in its slice, and acting through the stacked agent on [members, episodes, obs] at once.
-A policy evaluated by a sampled action (Actor-Critic, Soft Actor-Critic, Soft Q-learning) draws
-from each member's own evaluation generator, in the shapes its own evaluator draws, and the
-generator goes back to that evaluator after: each member's returns, generator states and recorded
-results are those its own evaluator would give with the same actions; the actions are the stacked
-network's, which is how the group trains too. Where this does not apply (episodes that gymnasium
-steps, an evaluation that searches from random starts), the caller evaluates the configuration
-with its run's own agent and evaluator. Which way a configuration is evaluated depends on the
+An evaluation that draws random numbers (a sampled action: Actor-Critic, Soft Actor-Critic, Soft
+Q-learning; a search from random starts: QT-Opt, PICNN) draws from each member's own evaluation
+generator, in the shapes its own evaluator draws, and the generator goes back to that evaluator
+after: each member's returns, generator states and recorded results are those its own evaluator
+would give with the same actions; the actions are the stacked network's, which is how the group
+trains too. Where this does not apply (episodes that gymnasium steps, Actor-Expert's gradient
+ascent for evaluation), the caller evaluates the configuration with its run's own agent and
+evaluator. Which way a configuration is evaluated depends on the
 configuration alone, so its numbers do not depend on its group.
 """
 
