@@ -30,7 +30,8 @@ from envs.episodes import SeededEpisodes
 
 def evaluated_together(runs: Sequence[Run], stack) -> list[tuple[int, Evaluated]]:
     """The (run index, configuration) pairs whose evaluation the stack computes: every live
-    configuration evaluated in batched episodes by a deterministic policy or by a sampled action.
+    configuration evaluated in batched episodes by a deterministic policy or with random draws (a
+    sampled action, a search from random starts).
     Which way a configuration is evaluated depends on it alone, never on its group or its variants."""
     def in_stack(params) -> bool:
         return stack.evaluates_deterministically(params) or stack.evaluates_by_sampling(params)
@@ -68,17 +69,17 @@ def evaluate_together(pairs: Sequence[tuple[int, Evaluated]], slots: Sequence[in
         by_member = torch.from_numpy(obs).reshape(len(members), n, -1)
         actions = np.zeros((len(members), n, stack.action_dim), dtype=np.float32)
         for rows in _passes(places, sampled):
-            slots = [places[k] for k in rows]
+            taken = [places[k] for k in rows]
             padded = by_member.new_zeros((width, *by_member.shape[1:]))
-            padded[slots] = by_member[rows]
+            padded[taken] = by_member[rows]
             if sampled[rows[0]]:
                 generators = [throwaway] * width
-                for k, slot in zip(rows, slots):
+                for k, slot in zip(rows, taken):
                     generators[slot] = cast(torch.Generator, action_generators[k])
                 computed = stack.sampled_evaluation_actions(padded, generators)
             else:
                 computed = stack.evaluation_actions(padded)
-            actions[rows] = computed[slots].numpy()
+            actions[rows] = computed[taken].numpy()
         bad = ~np.isfinite(actions).reshape(len(members), -1).all(axis=1)
         non_finite[:] |= bad
         actions[bad] = 0.0   # a member whose policy diverged: its episodes go on, its result is void

@@ -221,6 +221,22 @@ def test_a_member_that_diverges_mid_run_ends_there_and_its_group_goes_on(build):
     assert curves(results)[2] == curves(undisturbed)[1]
 
 
+@pytest.mark.parametrize("agent", ["sac", "ac"])
+def test_a_runs_sampled_and_mean_evaluations_in_one_group_are_each_those_it_gives_alone(agent):
+    """Runs evaluated both ways (one training, two configurations) beside a run evaluated one way:
+    the stack evaluates the sampled and the mean configurations in passes of their own, and every
+    configuration records what it records trained alone."""
+    def both(lr):
+        return [RunConfig.build(agent, "Bimodal", params={"actor_lr": lr, "eval_action": way},
+                                protocol=SHORT) for way in ("sample", "mean")]
+    members = [(both(1e-3), 0), (both(1e-2)[:1], 1), (both(1e-4), 2)]
+    group = run_group(members)
+    for (configs, seed), results in zip(members, group):
+        for config, result in zip(configs, results):
+            assert curves([[result]]) == curves(run_group([([config], seed)]))
+    assert group[0][0].eval_means != group[0][1].eval_means   # two ways, two curves
+
+
 EVALUATED_WITH_DRAWS = [sac, ac, sql, sql_pendulum, qt_opt, qt_opt_pendulum, picnn, picnn_pendulum]
 
 
