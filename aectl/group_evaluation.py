@@ -9,9 +9,10 @@ Q-learning; a search from random starts: QT-Opt, PICNN) draws from each member's
 generator, in the shapes its own evaluator draws, and the generator goes back to that evaluator
 after: each member's returns, generator states and recorded results are those its own evaluator
 would give with the same actions; the actions are the stacked network's, which is how the group
-trains too. Where this does not apply (episodes that gymnasium steps, Actor-Expert's gradient
-ascent for evaluation), the caller evaluates the configuration with its run's own agent and
-evaluator. Which way a configuration is evaluated depends on the
+trains too. Each way of evaluating (the configuration's evaluation-only parameters, such as
+Actor-Expert's gradient ascent after its greedy action) takes passes of its own. Where this does
+not apply (episodes that gymnasium steps), the caller evaluates the configuration with its run's
+own agent and evaluator. Which way a configuration is evaluated depends on the
 configuration alone, so its numbers do not depend on its group.
 """
 
@@ -24,6 +25,7 @@ import torch
 
 from aectl.evaluations import Evaluated
 from aectl.runner import Run
+from agents.params import evaluation_choices
 from envs.batched_episodes import batched_episodes
 from envs.episodes import SeededEpisodes
 
@@ -56,6 +58,7 @@ def evaluate_together(pairs: Sequence[tuple[int, Evaluated]], slots: Sequence[in
         seeds += member.evaluate.seeds
         member.evaluate.seeds = [None] * n
     sampled = [stack.evaluates_by_sampling(member.params) for member in members]
+    ways = [evaluation_way(member.params) for member in members]
     # A sampling member's evaluation generator; the other slots of a pass draw from a throwaway one.
     action_generators = [member.evaluate.action_generator() if samples else None
                          for member, samples in zip(members, sampled)]
@@ -64,21 +67,22 @@ def evaluate_together(pairs: Sequence[tuple[int, Evaluated]], slots: Sequence[in
 
     def act(obs: np.ndarray) -> np.ndarray:
         # One stacked forward per batch of evaluation episodes: each configuration's rows go to its
-        # run's slot (two configurations of one run take two passes, one slot each; deterministic
-        # and sampled configurations take a pass each).
+        # run's slot (two configurations of one run take two passes, one slot each; each way of
+        # evaluating takes passes of its own).
         by_member = torch.from_numpy(obs).reshape(len(members), n, -1)
         actions = np.zeros((len(members), n, stack.action_dim), dtype=np.float32)
-        for rows in _passes(places, sampled):
+        for rows in _passes(places, ways):
             taken = [places[k] for k in rows]
             padded = by_member.new_zeros((width, *by_member.shape[1:]))
             padded[taken] = by_member[rows]
-            if sampled[rows[0]]:
-                generators = [throwaway] * width
-                for k, slot in zip(rows, taken):
-                    generators[slot] = cast(torch.Generator, action_generators[k])
-                computed = stack.sampled_evaluation_actions(padded, generators)
-            else:
-                computed = stack.evaluation_actions(padded)
+            with stack.evaluating_as(members[rows[0]].params):
+                if sampled[rows[0]]:
+                    generators = [throwaway] * width
+                    for k, slot in zip(rows, taken):
+                        generators[slot] = cast(torch.Generator, action_generators[k])
+                    computed = stack.sampled_evaluation_actions(padded, generators)
+                else:
+                    computed = stack.evaluation_actions(padded)
             actions[rows] = computed[taken].numpy()
         bad = ~np.isfinite(actions).reshape(len(members), -1).all(axis=1)
         non_finite[:] |= bad
@@ -99,13 +103,19 @@ def evaluate_together(pairs: Sequence[tuple[int, Evaluated]], slots: Sequence[in
         member.result.eval_stds.append(float(returns[k].std()))
 
 
-def _passes(places: Sequence[int], sampled: Sequence[bool]) -> list[list[int]]:
+def evaluation_way(params) -> tuple:
+    """What a configuration's evaluation-only parameters say (the way it evaluates): the
+    configurations of one pass share it."""
+    return tuple(getattr(params, name) for name in evaluation_choices(type(params)))
+
+
+def _passes(places: Sequence[int], ways: Sequence[tuple]) -> list[list[int]]:
     """Indices of ``places`` split into passes in which no slot appears twice and every
-    configuration is evaluated the same way (``sampled`` or not)."""
+    configuration is evaluated the same way (``ways``)."""
     passes: list[list[int]] = []
     for k, place in enumerate(places):
         for rows in passes:
-            if sampled[rows[0]] == sampled[k] and all(places[j] != place for j in rows):
+            if ways[rows[0]] == ways[k] and all(places[j] != place for j in rows):
                 rows.append(k)
                 break
         else:

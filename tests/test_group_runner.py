@@ -237,6 +237,52 @@ def test_a_runs_sampled_and_mean_evaluations_in_one_group_are_each_those_it_give
     assert group[0][0].eval_means != group[0][1].eval_means   # two ways, two curves
 
 
+def ae_ascent_for_eval(actor_lr=1e-3):
+    """Actor-Expert evaluated by its greedy action improved by gradient ascent on its Q."""
+    return ae(actor_lr, ascent_for_eval=True)
+
+
+def ae_plus_ascent_for_eval_pendulum(actor_lr=1e-3):
+    return RunConfig.build("ae_plus", "Pendulum", params={"actor_lr": actor_lr, "ascent_for_eval": True},
+                           protocol={"train_steps": 60, "eval_every": 30})
+
+
+@pytest.mark.parametrize("build", [ae_ascent_for_eval, ae_plus_ascent_for_eval_pendulum, ac_mean, ddpg],
+                         ids=lambda build: build.__name__)
+def test_a_deterministic_evaluation_in_the_stack_gives_each_members_own_actions(build):
+    """Each member's evaluation actions through the stack (gradient ascent after the greedy action
+    included) are those its own agent gives, up to the batched products' rounding."""
+    members = [([build(1e-3)], 0), ([build(1e-2)], 1)]
+    with GroupRun(members) as group:
+        for run in group.runs:
+            run.begin()
+        for _ in range(40):
+            group.step()
+        params = [run.evaluations.members[0].params for run in group.runs]
+        assert all(group.stack.evaluates_deterministically(p) for p in params)
+        torch.manual_seed(3)
+        obs = torch.randn(group.width, 10, group.runs[0].agent.obs_dim)
+        with group.stack.evaluating_as(params[0]):
+            stacked = group.stack.evaluation_actions(obs)
+        for i, run in enumerate(group.runs):
+            group.stack.write_policy(i)
+            with run.agent.evaluating_as(params[i]):
+                alone = run.agent.evaluation_action(obs[i])
+            assert torch.allclose(stacked[i], alone, atol=1e-5)
+
+
+def test_a_runs_greedy_and_ascent_evaluations_in_one_group_are_each_those_it_gives_alone():
+    """Actor-Expert evaluated by its greedy action and, from the same training, with gradient
+    ascent after it: the stack evaluates each way in passes of its own, as each gives alone."""
+    def both(lr):
+        return [ae(lr), ae(lr, ascent_for_eval=True)]
+    members = [(both(1e-3), 0), (both(1e-2)[:1], 1), (both(1e-4), 2)]
+    group = run_group(members)
+    for (configs, seed), results in zip(members, group):
+        for config, result in zip(configs, results):
+            assert curves([[result]]) == curves(run_group([([config], seed)]))
+
+
 EVALUATED_WITH_DRAWS = [sac, ac, sql, sql_pendulum, qt_opt, qt_opt_pendulum, picnn, picnn_pendulum]
 
 

@@ -64,9 +64,7 @@ class StackedActorExpert(StackedAgent):
 
     @staticmethod
     def evaluates_deterministically(params) -> bool:
-        """Evaluated by the greedy action, which the stack computes (with gradient ascent on the
-        Expert after it, its run's own agent evaluates)."""
-        return not params.ascent_for_eval
+        return True   # the greedy action, and gradient ascent from it: no random number
 
     # -- the networks, every member at once: inputs [S, B, ...] ------------------------------------
     def actor_features(self, p: StackedParameters, obs: torch.Tensor) -> torch.Tensor:
@@ -117,8 +115,13 @@ class StackedActorExpert(StackedAgent):
 
     @torch.no_grad()
     def evaluation_actions(self, obs: torch.Tensor) -> torch.Tensor:
-        """The greedy action of every member, from observations [S, n, obs_dim]."""
-        return self.greedy(self.net, obs)
+        """The greedy action of every member, from observations [S, n, obs_dim]; with
+        ``ascent_for_eval``, improved by gradient ascent on the online Q."""
+        action = self.greedy(self.net, obs)
+        if self.params.ascent_for_eval:
+            online = self.q_of_actions(self.net, obs, self.expert_features(self.net, obs))
+            action = self.ascend(online, action)
+        return action
 
     # -- learning ----------------------------------------------------------------------------------
     def update(self, batch: Batch, record: bool = False) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:

@@ -4,9 +4,12 @@ member's slice as it is through an update."""
 from __future__ import annotations
 
 import contextlib
-from typing import ClassVar, Iterator, Sequence
+import dataclasses
+from typing import Any, ClassVar, Iterator, Sequence
 
 import torch
+
+from agents.params import evaluation_choices
 
 
 class StackedAgent:
@@ -15,6 +18,7 @@ class StackedAgent:
     optimisers; ``members`` are those agents."""
 
     members: list
+    params: Any   # the first member's parameters: every member's but the learning rates
     # The stacks an evaluation needs (the policy), and every stack a checkpoint needs.
     policy_stacks: ClassVar[tuple[str, ...]] = ()
     trained_stacks: ClassVar[tuple[str, ...]] = ()
@@ -26,6 +30,18 @@ class StackedAgent:
         (``sampled_evaluation_actions``); an agent whose evaluation draws says so, every other
         evaluates deterministically or with its run's own agent."""
         return False
+
+    @contextlib.contextmanager
+    def evaluating_as(self, params) -> Iterator[None]:
+        """Evaluate every member as configured by ``params``' evaluation-only fields (one training
+        serves several ways of evaluating, as ``Agent.evaluating_as`` does for a single run)."""
+        trained_with = self.params
+        self.params = dataclasses.replace(trained_with, **{name: getattr(params, name)
+                                                           for name in evaluation_choices(type(params))})
+        try:
+            yield
+        finally:
+            self.params = trained_with
 
     def write_policy(self, member: int) -> None:
         """Member ``member``'s current policy into its agent (enough to evaluate it)."""

@@ -34,6 +34,7 @@ class StackedDDPG(StackedAgent):
     def __init__(self, members: Sequence[DDPG], generators: Sequence[torch.Generator] = ()):
         self.members = list(members)  # DDPG draws from numpy only: no torch generator is used
         first = self.members[0]
+        self.params = first.params
         self.gamma, self.tau = first.params.gamma, first.params.tau
         self.action_dim = first.action_dim
         self.center, self.half_range = first.net.center, first.net.half_range
