@@ -10,6 +10,7 @@ reads what aectl writes.
 from __future__ import annotations
 
 import io
+import sqlite3
 from pathlib import Path
 
 import numpy as np
@@ -237,7 +238,12 @@ def test_a_database_from_before_the_diagnostics_table_is_upgraded_then_exports(f
 
     _, url = finished
     old = tmp_path / "old.db"
-    old.write_bytes(Path(url.split(":///", 1)[1]).read_bytes())
+    # Through SQLite's backup, not the file's bytes: the fixture's database is in WAL mode, and
+    # what its open engine wrote may still be in the -wal file (then the copy had no tables).
+    source, copy = sqlite3.connect(url.split(":///", 1)[1]), sqlite3.connect(old)
+    source.backup(copy)
+    source.close()
+    copy.close()
     engine = create_engine(f"sqlite:///{old}")
     with engine.begin() as conn:
         conn.exec_driver_sql("DROP TABLE diagnostics")
