@@ -57,32 +57,34 @@ def evaluate_together(pairs: Sequence[tuple[int, Evaluated]], slots: Sequence[in
         together.generators[k * n:(k + 1) * n] = episodes[k].generators
         seeds += member.evaluate.seeds
         member.evaluate.seeds = [None] * n
-    sampled = [stack.evaluates_by_sampling(member.params) for member in members]
-    ways = [evaluation_way(member.params) for member in members]
     # A sampling member's evaluation generator; the other slots of a pass draw from a throwaway one.
-    action_generators = [member.evaluate.action_generator() if samples else None
-                         for member, samples in zip(members, sampled)]
+    action_generators = [member.evaluate.action_generator() if stack.evaluates_by_sampling(member.params)
+                         else None for member in members]
     throwaway = torch.Generator()
+    # Each configuration's rows go to its run's slot: two configurations of one run take two
+    # passes, one slot each, and each way of evaluating takes passes of its own. A pass is the
+    # same at every step of the episodes: its rows, their slots, its parameters and its generators.
+    passes = []
+    for rows in _passes(places, [evaluation_way(member.params) for member in members]):
+        taken = [places[k] for k in rows]
+        generators: list[torch.Generator] | None = None
+        if action_generators[rows[0]] is not None:
+            generators = [throwaway] * width
+            for k, slot in zip(rows, taken):
+                generators[slot] = cast(torch.Generator, action_generators[k])
+        passes.append((rows, taken, stack.evaluation_params(members[rows[0]].params), generators))
     non_finite = np.zeros(len(members), dtype=bool)
 
     def act(obs: np.ndarray) -> np.ndarray:
-        # One stacked forward per batch of evaluation episodes: each configuration's rows go to its
-        # run's slot (two configurations of one run take two passes, one slot each; each way of
-        # evaluating takes passes of its own).
+        # One stacked forward per pass and batch of evaluation episodes.
         by_member = torch.from_numpy(obs).reshape(len(members), n, -1)
         actions = np.zeros((len(members), n, stack.action_dim), dtype=np.float32)
-        for rows in _passes(places, ways):
-            taken = [places[k] for k in rows]
+        for rows, taken, params, generators in passes:
             padded = by_member.new_zeros((width, *by_member.shape[1:]))
             padded[taken] = by_member[rows]
-            with stack.evaluating_as(members[rows[0]].params):
-                if sampled[rows[0]]:
-                    generators = [throwaway] * width
-                    for k, slot in zip(rows, taken):
-                        generators[slot] = cast(torch.Generator, action_generators[k])
-                    computed = stack.sampled_evaluation_actions(padded, generators)
-                else:
-                    computed = stack.evaluation_actions(padded)
+            with stack.evaluating_with(params):
+                computed = (stack.evaluation_actions(padded) if generators is None
+                            else stack.sampled_evaluation_actions(padded, generators))
             actions[rows] = computed[taken].numpy()
         bad = ~np.isfinite(actions).reshape(len(members), -1).all(axis=1)
         non_finite[:] |= bad

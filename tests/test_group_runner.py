@@ -221,14 +221,24 @@ def test_a_member_that_diverges_mid_run_ends_there_and_its_group_goes_on(build):
     assert curves(results)[2] == curves(undisturbed)[1]
 
 
-@pytest.mark.parametrize("agent", ["sac", "ac"])
-def test_a_runs_sampled_and_mean_evaluations_in_one_group_are_each_those_it_gives_alone(agent):
-    """Runs evaluated both ways (one training, two configurations) beside a run evaluated one way:
-    the stack evaluates the sampled and the mean configurations in passes of their own, and every
-    configuration records what it records trained alone."""
+def sample_and_mean(agent):
     def both(lr):
         return [RunConfig.build(agent, "Bimodal", params={"actor_lr": lr, "eval_action": way},
                                 protocol=SHORT) for way in ("sample", "mean")]
+    return both
+
+
+def greedy_and_ascent(lr):
+    return [ae(lr), ae(lr, ascent_for_eval=True)]
+
+
+@pytest.mark.parametrize("both", [sample_and_mean("sac"), sample_and_mean("ac"), greedy_and_ascent],
+                         ids=["sac sample and mean", "ac sample and mean", "ae greedy and ascent"])
+def test_a_runs_two_evaluations_in_one_group_are_each_those_it_gives_alone(both):
+    """Runs evaluated two ways (one training, two configurations: a sampled action and the mean;
+    the greedy action and gradient ascent after it) beside a run evaluated one way: the stack
+    evaluates each way in passes of its own, and every configuration records what it records
+    trained alone."""
     members = [(both(1e-3), 0), (both(1e-2)[:1], 1), (both(1e-4), 2)]
     group = run_group(members)
     for (configs, seed), results in zip(members, group):
@@ -247,70 +257,41 @@ def ae_plus_ascent_for_eval_pendulum(actor_lr=1e-3):
                            protocol={"train_steps": 60, "eval_every": 30})
 
 
-@pytest.mark.parametrize("build", [ae_ascent_for_eval, ae_plus_ascent_for_eval_pendulum, ac_mean, ddpg],
-                         ids=lambda build: build.__name__)
-def test_a_deterministic_evaluation_in_the_stack_gives_each_members_own_actions(build):
-    """Each member's evaluation actions through the stack (gradient ascent after the greedy action
-    included) are those its own agent gives, up to the batched products' rounding."""
-    members = [([build(1e-3)], 0), ([build(1e-2)], 1)]
-    with GroupRun(members) as group:
-        for run in group.runs:
-            run.begin()
-        for _ in range(40):
-            group.step()
-        params = [run.evaluations.members[0].params for run in group.runs]
-        assert all(group.stack.evaluates_deterministically(p) for p in params)
-        torch.manual_seed(3)
-        obs = torch.randn(group.width, 10, group.runs[0].agent.obs_dim)
-        with group.stack.evaluating_as(params[0]):
-            stacked = group.stack.evaluation_actions(obs)
-        for i, run in enumerate(group.runs):
-            group.stack.write_policy(i)
-            with run.agent.evaluating_as(params[i]):
-                alone = run.agent.evaluation_action(obs[i])
-            assert torch.allclose(stacked[i], alone, atol=1e-5)
-
-
-def test_a_runs_greedy_and_ascent_evaluations_in_one_group_are_each_those_it_gives_alone():
-    """Actor-Expert evaluated by its greedy action and, from the same training, with gradient
-    ascent after it: the stack evaluates each way in passes of its own, as each gives alone."""
-    def both(lr):
-        return [ae(lr), ae(lr, ascent_for_eval=True)]
-    members = [(both(1e-3), 0), (both(1e-2)[:1], 1), (both(1e-4), 2)]
-    group = run_group(members)
-    for (configs, seed), results in zip(members, group):
-        for config, result in zip(configs, results):
-            assert curves([[result]]) == curves(run_group([([config], seed)]))
-
-
 EVALUATED_WITH_DRAWS = [sac, ac, sql, sql_pendulum, qt_opt, qt_opt_pendulum, picnn, picnn_pendulum]
+EVALUATED_DETERMINISTICALLY = [ae_ascent_for_eval, ae_plus_ascent_for_eval_pendulum, ac_mean, ddpg]
 
 
-@pytest.mark.parametrize("build", EVALUATED_WITH_DRAWS, ids=lambda build: build.__name__)
-def test_a_sampled_evaluation_in_the_stack_draws_what_each_members_own_evaluator_draws(build):
-    """Evaluated by a sampled action or a search from random starts, each member's actions through
-    the stack are those its own agent gives with its evaluation generator (up to the batched
-    products' rounding), and the generator moves exactly as it would have: the draws are the
-    member's own."""
+@pytest.mark.parametrize("build", EVALUATED_WITH_DRAWS + EVALUATED_DETERMINISTICALLY,
+                         ids=lambda build: build.__name__)
+def test_an_evaluation_in_the_stack_gives_each_members_own_actions_and_draws(build):
+    """Each member's evaluation actions through the stack are those its own agent gives (up to
+    the batched products' rounding), deterministic ones (gradient ascent after the greedy action
+    included) and those with random draws (a sampled action, a search from random starts); with
+    draws, the member's evaluation generator moves exactly as its own evaluator's would: the
+    draws are the member's own."""
     members = [([build(1e-3)], 0), ([build(1e-2)], 1)]
     with GroupRun(members) as group:
         for run in group.runs:
             run.begin()
         for _ in range(40):   # trained a little, so that the two policies differ
             group.step()
-        params = [run.evaluations.members[0].params for run in group.runs]
-        assert all(group.stack.evaluates_by_sampling(p) and not group.stack.evaluates_deterministically(p)
+        stack, params = group.stack, [run.evaluations.members[0].params for run in group.runs]
+        draws = build in EVALUATED_WITH_DRAWS
+        assert all(stack.evaluates_by_sampling(p) == draws and stack.evaluates_deterministically(p) != draws
                    for p in params)
         torch.manual_seed(3)
         obs = torch.randn(group.width, 10, group.runs[0].agent.obs_dim)
         generators = [torch.Generator().manual_seed(100 + slot) for slot in range(group.width)]
-        stacked = group.stack.sampled_evaluation_actions(obs, generators)
+        with stack.evaluating_with(stack.evaluation_params(params[0])):
+            stacked = (stack.sampled_evaluation_actions(obs, generators) if draws
+                       else stack.evaluation_actions(obs))
         for i, run in enumerate(group.runs):
-            group.stack.write_policy(i)
+            stack.write_policy(i)
             torch.manual_seed(100 + i)
             with run.agent.evaluating_as(params[i]):
                 alone = run.agent.evaluation_action(obs[i])
-            assert torch.equal(generators[i].get_state(), torch.get_rng_state())
+            if draws:
+                assert torch.equal(generators[i].get_state(), torch.get_rng_state())
             assert torch.allclose(stacked[i], alone, atol=1e-5)
         assert not torch.allclose(stacked[0], stacked[1], atol=1e-3)
 

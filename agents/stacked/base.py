@@ -31,13 +31,17 @@ class StackedAgent:
         evaluates deterministically or with its run's own agent."""
         return False
 
+    def evaluation_params(self, params):
+        """The stack's parameters evaluating as ``params`` does: its own (every member's but the
+        learning rates) with ``params``' evaluation-only fields, as ``Agent.evaluating_as`` takes
+        them for a single run (one training serves several ways of evaluating)."""
+        return dataclasses.replace(self.params, **{name: getattr(params, name)
+                                                   for name in evaluation_choices(type(params))})
+
     @contextlib.contextmanager
-    def evaluating_as(self, params) -> Iterator[None]:
-        """Evaluate every member as configured by ``params``' evaluation-only fields (one training
-        serves several ways of evaluating, as ``Agent.evaluating_as`` does for a single run)."""
-        trained_with = self.params
-        self.params = dataclasses.replace(trained_with, **{name: getattr(params, name)
-                                                           for name in evaluation_choices(type(params))})
+    def evaluating_with(self, params) -> Iterator[None]:
+        """Every member evaluates with ``params`` (from ``evaluation_params``) inside the block."""
+        trained_with, self.params = self.params, params
         try:
             yield
         finally:
