@@ -30,15 +30,12 @@ from envs.batched_episodes import batched_episodes
 from envs.episodes import SeededEpisodes
 
 
-def evaluated_together(runs: Sequence[Run], stack) -> list[tuple[int, Evaluated]]:
+def evaluated_together(runs: Sequence[Run]) -> list[tuple[int, Evaluated]]:
     """The (run index, configuration) pairs whose evaluation the stack computes: every live
-    configuration evaluated in batched episodes by a deterministic policy or with random draws (a
-    sampled action, a search from random starts).
+    configuration evaluated in batched episodes (the others step gymnasium's environments).
     Which way a configuration is evaluated depends on it alone, never on its group or its variants."""
-    def in_stack(params) -> bool:
-        return stack.evaluates_deterministically(params) or stack.evaluates_by_sampling(params)
     return [(k, member) for k, run in enumerate(runs) for member in run.evaluations.live()
-            if in_stack(member.params) and isinstance(member.evaluate.episodes, SeededEpisodes)]
+            if isinstance(member.evaluate.episodes, SeededEpisodes)]
 
 
 def evaluate_together(pairs: Sequence[tuple[int, Evaluated]], slots: Sequence[int], stack, width: int,
@@ -58,7 +55,7 @@ def evaluate_together(pairs: Sequence[tuple[int, Evaluated]], slots: Sequence[in
         seeds += member.evaluate.seeds
         member.evaluate.seeds = [None] * n
     # A sampling member's evaluation generator; the other slots of a pass draw from a throwaway one.
-    action_generators = [member.evaluate.action_generator() if stack.evaluates_by_sampling(member.params)
+    action_generators = [member.evaluate.action_generator() if stack.evaluation_draws(member.params)
                          else None for member in members]
     throwaway = torch.Generator()
     # Each configuration's rows go to its run's slot: two configurations of one run take two
@@ -74,14 +71,18 @@ def evaluate_together(pairs: Sequence[tuple[int, Evaluated]], slots: Sequence[in
                 generators[slot] = cast(torch.Generator, action_generators[k])
         passes.append((rows, taken, stack.evaluation_params(members[rows[0]].params), generators))
     non_finite = np.zeros(len(members), dtype=bool)
+    whole = list(range(width))
 
     def act(obs: np.ndarray) -> np.ndarray:
         # One stacked forward per pass and batch of evaluation episodes.
         by_member = torch.from_numpy(obs).reshape(len(members), n, -1)
         actions = np.zeros((len(members), n, stack.action_dim), dtype=np.float32)
         for rows, taken, params, generators in passes:
-            padded = by_member.new_zeros((width, *by_member.shape[1:]))
-            padded[taken] = by_member[rows]
+            if rows == taken == whole:   # a full group's one pass: every member at its own slot
+                padded = by_member
+            else:
+                padded = by_member.new_zeros((width, *by_member.shape[1:]))
+                padded[taken] = by_member[rows]
             with stack.evaluating_with(params):
                 computed = (stack.evaluation_actions(padded) if generators is None
                             else stack.sampled_evaluation_actions(padded, generators))

@@ -43,7 +43,7 @@ from aectl.group_evaluation import evaluate_together, evaluated_together
 from aectl.run_result import Diverged, RunResult
 from aectl.runner import Checkpoint, Run, RunInterrupted, flushing_denormals, restored_run
 from aectl.stopwatch import Stopwatch
-from agents.replay import Batch
+from agents.replay import StackedReplay
 from agents.stacked import stacked_agent
 from agents.stacked.registry import per_member_params
 
@@ -103,6 +103,7 @@ class GroupRun:
             self.close()  # a run may be half-restored; none is handed out
             raise
         self.protocol = self.runs[0].protocol
+        self.replay = StackedReplay([run.buffer for run in self.runs])
         agents = [run.agent for run in self.runs]
         idle = [copy.deepcopy(agents[-1]) for _ in range(width - len(agents))]
         idle_generators = [generator_at(self.generators[-1].get_state()) for _ in idle]
@@ -151,7 +152,7 @@ class GroupRun:
         """The members ``due`` evaluate: in one batch of episodes through the stack, the
         configurations it can evaluate so; the others with their run's own agent and evaluator."""
         runs = [self.runs[i] for i in due]
-        together = evaluated_together(runs, self.stack)
+        together = evaluated_together(runs)
         if together:
             evaluate_together(together, due, self.stack, self.width, [run.t for run in runs])
         for k, i in enumerate(due):
@@ -164,9 +165,7 @@ class GroupRun:
     def _update(self, learners: list[int]) -> None:
         """One stacked update; the live members that do not learn yet (a run that started beside
         resumed ones) come out of it as they went in."""
-        size = self.protocol["batch_size"]
-        batches = self._padded([self.runs[i].buffer.sample(size) for i in learners], learners)
-        stacked_batch = Batch(*(torch.stack(field) for field in zip(*batches)))
+        stacked_batch = self.replay.sample(learners, self.width, self.protocol["batch_size"])
         recorded = [i for i in learners if self.runs[i].diagnostics_due(self.runs[i].t)]
         resting = [i for i, alive in enumerate(self.live) if alive and i not in learners]
         with flushing_denormals(), self.stack.unchanged(resting, self.generators):

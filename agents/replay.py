@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import NamedTuple, Sequence
 
 import numpy as np
 import torch
@@ -53,10 +53,23 @@ class ReplayBuffer:
         self.cursor = (i + 1) % self.capacity
         self.size = min(self.size + 1, self.capacity)
 
+    def indices(self, batch_size: int) -> np.ndarray:
+        """The positions of the next batch, drawn from the buffer's generator."""
+        return self.rng.integers(0, self.size, size=batch_size)
+
     def sample(self, batch_size: int) -> Batch:
-        idx = self.rng.integers(0, self.size, size=batch_size)
+        idx = self.indices(batch_size)
         arrays = self.arrays
         return Batch(*(torch.from_numpy(arrays[name][idx]) for name in self.FIELDS))
+
+    def store_in(self, arrays: dict[str, np.ndarray]) -> None:
+        """Keep the transitions in ``arrays`` (one per field, of this buffer's shapes) from now on,
+        with what the buffer holds copied there."""
+        for name in self.FIELDS:
+            arrays[name][:self.size] = self.arrays[name][:self.size]   # the rest was never written
+        self.arrays = arrays
+        self.obs, self.actions, self.rewards, self.next_obs, self.not_done = (
+            torch.from_numpy(arrays[name]) for name in self.FIELDS)
 
     def state_dict(self) -> dict:
         n = self.size
@@ -72,3 +85,32 @@ class ReplayBuffer:
         self.size, self.cursor = n, state["cursor"]
         if "rng" in state:
             self.rng.bit_generator.state = state["rng"]
+
+
+class StackedReplay:
+    """The replay buffers of a group's runs in one storage per field, [runs, capacity, ...].
+
+    Each buffer keeps its own generator, size and cursor and writes into its own slice, so it
+    draws and holds what it would alone (and checkpoints as it would); a batch for every member
+    of the group is then one gather per field instead of one per field and member, and comes out
+    stacked.
+    """
+
+    def __init__(self, buffers: Sequence[ReplayBuffer]):
+        self.buffers = list(buffers)
+        # Zeros, as a buffer's own storage starts: memory is taken as transitions arrive.
+        self.arrays = {name: np.zeros((len(self.buffers), *self.buffers[0].arrays[name].shape), np.float32)
+                       for name in ReplayBuffer.FIELDS}
+        for k, buffer in enumerate(self.buffers):
+            buffer.store_in({name: stacked[k] for name, stacked in self.arrays.items()})
+
+    def sample(self, members: Sequence[int], width: int, batch_size: int) -> Batch:
+        """A batch of each of ``members`` (indices into the buffers) at its own slot of ``width``,
+        fields [width, batch_size, ...], drawn as each buffer's ``sample`` draws; every other
+        slot holds the first member's batch (its computation is discarded)."""
+        rows = np.full(width, members[0])
+        rows[list(members)] = members
+        drawn = {i: self.buffers[i].indices(batch_size) for i in members}
+        positions = np.stack([drawn[i] for i in rows])
+        return Batch(*(torch.from_numpy(self.arrays[name][rows[:, None], positions])
+                       for name in ReplayBuffer.FIELDS))

@@ -3,6 +3,7 @@
     python benchmarks/fingerprints.py --write before.json      # on the old checkout
     python benchmarks/fingerprints.py --compare before.json    # on the new one; exit 1 on a change
     python benchmarks/fingerprints.py --only ae --compare before.json
+    python benchmarks/fingerprints.py --group --write before.json   # the group engine's numbers
 
 Each case is one short run through ``aectl.runner.run_together`` (the worker's own entry point)
 with training diagnostics recorded at every update, so a case's fingerprint covers every
@@ -14,6 +15,11 @@ evaluation by the mean action, evaluation variants trained once), and three agen
 MuJoCo robots (one of them with terminating episodes). Fingerprints are of this machine and
 this torch build: compare two checkouts on the same machine, not against a stored file from
 another.
+
+With ``--group`` each case trains as a group of three members instead (``aectl.group_runner``,
+seeds 3, 4 and 5, the second at twice the first's learning rates, at the engine's width) and
+fingerprints every member's results: the proof for a change to the group engine. MuJoCo cases
+are left out there (a group evaluates them run by run, as a single run does).
 """
 
 from __future__ import annotations
@@ -28,8 +34,10 @@ import time
 
 import numpy as np
 
-from aectl.config import RunConfig
+from aectl.config import GROUP_WIDTH, RunConfig
+from aectl.group_runner import run_group
 from aectl.runner import run_together
+from agents.stacked.registry import per_member_params
 
 QUICK_PENDULUM = {"train_steps": 600, "eval_every": 100, "eval_episodes": 3}
 QUICK_MUJOCO = {"train_steps": 120, "eval_every": 60, "eval_episodes": 1}
@@ -80,7 +88,29 @@ def fingerprint(name: str, agent: str, env: str, params: dict, protocol: dict,
     protocol = {**protocol, "diagnostics_every": 1}
     configs = [RunConfig.build(agent, env, {**params, **extra}, protocol=protocol)
                for extra in [{}, *variants]]
-    results = run_together(configs, seed=3)
+    return result_prints(name, run_together(configs, seed=3))
+
+
+def group_fingerprint(name: str, agent: str, env: str, params: dict, protocol: dict,
+                      variants: list[dict]) -> dict[str, str]:
+    """The fingerprints of a group of three members (``--group``), keyed by name and member."""
+    protocol = {**protocol, "diagnostics_every": 1, "group_width": GROUP_WIDTH}
+    members = []
+    for member, seed in enumerate((3, 4, 5)):
+        faster = {}
+        if member == 1:  # a neighbour at other learning rates, as a sweep's group has
+            defaults = RunConfig.build(agent, env, params).agent_params()
+            faster = {key: 2 * getattr(defaults, key) for key in per_member_params(agent)}
+        configs = [RunConfig.build(agent, env, {**params, **faster, **extra}, protocol=protocol)
+                   for extra in [{}, *variants]]
+        members.append((configs, seed))
+    prints = {}
+    for member, results in enumerate(run_group(members)):
+        prints.update(result_prints(f"{name}@{member}", results))
+    return prints
+
+
+def result_prints(name: str, results) -> dict[str, str]:
     prints = {}
     for index, result in enumerate(results):
         digest = hashlib.sha256()
@@ -99,12 +129,16 @@ def main(argv: list[str] | None = None) -> int:
     action.add_argument("--write", metavar="FILE", help="write the fingerprints as JSON")
     action.add_argument("--compare", metavar="FILE", help="compare with fingerprints written earlier")
     parser.add_argument("--only", nargs="+", metavar="PREFIX", help="only the cases whose name starts so")
+    parser.add_argument("--group", action="store_true",
+                        help="train each case as a group of three members (the group engine)")
     args = parser.parse_args(argv)
     cases = [c for c in CASES if not args.only or any(c[0].startswith(p) for p in args.only)]
+    if args.group:
+        cases = [c for c in cases if c[2] in ("Bimodal", "Pendulum")]
     found: dict[str, str] = {}
     for case in cases:
         start = time.perf_counter()
-        prints = fingerprint(*case)
+        prints = (group_fingerprint if args.group else fingerprint)(*case)
         found.update(prints)
         print(f"{case[0]:<28} {time.perf_counter() - start:6.1f} s  {next(iter(prints.values()))[:16]}",
               flush=True)

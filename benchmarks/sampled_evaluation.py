@@ -10,8 +10,8 @@ ascent after the greedy action).
 Each ``agent:env:steps`` trains one group of 8 runs (learning rates 1e-4 to 5e-3, seeds 0-7) with
 the protocol's evaluations (Pendulum every 100 steps, Bimodal every 5), twice per round: once
 evaluating member by member, through each run's own agent (the path before the stacked one,
-restored by switching the stack's ``evaluates_by_sampling`` and ``evaluates_deterministically``
-off), and once through the stack. ``--params`` are given to every run. The
+restored by handing the group engine no configuration to evaluate together), and once through
+the stack. ``--params`` are given to every run. The
 rounds are interleaved in this process on one torch thread, so that a busy machine slows both
 alike, after one short untimed group each way. Printed: the median time of each, the median of
 the rounds' ratios, the largest difference between the two ways' evaluation means (the batched
@@ -31,29 +31,23 @@ import time
 
 import torch
 
+from aectl import group_runner
 from aectl.config import RunConfig
 from aectl.group_runner import run_group
-from agents.stacked.registry import per_member_params, stacked_class
+from agents.stacked.registry import per_member_params
 
 LEARNING_RATES = (1e-3, 5e-4, 1e-4, 5e-3, 1e-3, 5e-4, 1e-4, 5e-3)
 
 
 @contextlib.contextmanager
-def member_by_member(agent: str):
-    """The stacked agent of ``agent`` leaves every evaluation to its members' runs."""
-    cls = stacked_class(agent)
-    own = {name: cls.__dict__[name] for name in ("evaluates_by_sampling", "evaluates_deterministically")
-           if name in cls.__dict__}
-    for name in ("evaluates_by_sampling", "evaluates_deterministically"):
-        setattr(cls, name, staticmethod(lambda params: False))
+def member_by_member():
+    """The group engine leaves every evaluation to its members' runs."""
+    together = group_runner.evaluated_together
+    group_runner.evaluated_together = lambda runs: []
     try:
         yield
     finally:
-        for name in ("evaluates_by_sampling", "evaluates_deterministically"):
-            if name in own:
-                setattr(cls, name, own[name])
-            else:
-                delattr(cls, name)   # inherited again
+        group_runner.evaluated_together = together
 
 
 def timed_group(agent: str, env: str, steps: int, params: dict) -> tuple[float, list]:
@@ -78,11 +72,11 @@ def main() -> None:
     for spec in args.runs:
         agent, env, steps = spec.split(":")
         before, after, ratios, difference = [], [], [], 0.0
-        with member_by_member(agent):   # warm-up: a process's first group pays one-time costs
+        with member_by_member():   # warm-up: a process's first group pays one-time costs
             timed_group(agent, env, 40, params)
         timed_group(agent, env, 40, params)
         for _ in range(args.rounds):
-            with member_by_member(agent):
+            with member_by_member():
                 old, old_results = timed_group(agent, env, int(steps), params)
             new, new_results = timed_group(agent, env, int(steps), params)
             before.append(old)

@@ -277,8 +277,7 @@ def test_an_evaluation_in_the_stack_gives_each_members_own_actions_and_draws(bui
             group.step()
         stack, params = group.stack, [run.evaluations.members[0].params for run in group.runs]
         draws = build in EVALUATED_WITH_DRAWS
-        assert all(stack.evaluates_by_sampling(p) == draws and stack.evaluates_deterministically(p) != draws
-                   for p in params)
+        assert all(stack.evaluation_draws(p) == draws for p in params)
         torch.manual_seed(3)
         obs = torch.randn(group.width, 10, group.runs[0].agent.obs_dim)
         generators = [torch.Generator().manual_seed(100 + slot) for slot in range(group.width)]

@@ -14,12 +14,13 @@ from torch.nn import functional as F
 
 from aectl.config import RunConfig
 from aectl.evaluator import Evaluator, GymEpisodes, evaluation_actions, evaluation_episodes
-from aectl.runner import flushing_denormals, run
+from aectl.runner import Run, flushing_denormals, run
 from agents.ascent import ascend_q
 from agents.fast.input_gradients import mlp_input_gradient
 from agents.mixture import MixturePolicyHead
 from agents.networks import FusedAdam, LateFusionQ, mlp, soft_update
-from agents.replay import ReplayBuffer
+from agents.replay import Batch, ReplayBuffer, StackedReplay
+from agents.stacked import stacked_agent
 from envs.batched_episodes import batched_episodes
 from envs.bimodal_episodes import BimodalEpisodes
 from envs.pendulum_episodes import PendulumEpisodes
@@ -225,6 +226,55 @@ def test_replay_buffer_stores_float32_as_torch_did():
     twin = ReplayBuffer(4, 2, 1, np.random.default_rng(0))
     twin.load_state_dict(buffer.state_dict())
     assert all(torch.equal(a, b) for a, b in zip(twin.sample(50), buffer.sample(50)))
+
+
+def test_a_groups_stacked_replay_samples_what_each_buffer_samples_alone():
+    def filled(seed: int, steps: int) -> ReplayBuffer:
+        buffer = ReplayBuffer(5, 3, 2, np.random.default_rng(seed))
+        rng = np.random.default_rng(100 + seed)
+        for i in range(steps):   # members at different fills, one of them wrapped round its ring
+            buffer.add(rng.standard_normal(3), rng.standard_normal(2), float(rng.standard_normal()),
+                       rng.standard_normal(3), bool(i % 3 == 0))
+        return buffer
+    alone = [filled(seed, steps) for seed, steps in enumerate([7, 2, 4])]
+    grouped = [filled(seed, steps) for seed, steps in enumerate([7, 2, 4])]
+    replay = StackedReplay(grouped)
+    for rounds in range(3):
+        batch = replay.sample([0, 2], width=4, batch_size=6)
+        expected = [alone[0].sample(6), alone[0], alone[2].sample(6), alone[0]]
+        expected[1] = expected[3] = expected[0]   # the slots of no learner take the first's batch
+        for field, stacked in zip(Batch._fields, batch):
+            assert bits(stacked.numpy()) == bits(torch.stack([getattr(b, field) for b in expected]).numpy())
+        for buffer, twin in zip(alone, grouped):   # each buffer goes on storing and drawing alike
+            row = (np.full(3, rounds), np.ones(2), 1.0, np.zeros(3), False)
+            buffer.add(*row)
+            twin.add(*row)
+    for buffer, twin in zip(alone, grouped):
+        assert all(torch.equal(a, b) for a, b in zip(buffer.state_dict().values(), twin.state_dict().values())
+                   if isinstance(a, torch.Tensor))
+        assert buffer.rng.bit_generator.state == twin.rng.bit_generator.state
+
+
+def test_a_stacks_ou_exploration_is_each_members_own():
+    config = RunConfig.build("ddpg", "Pendulum")
+    members = [Run(config, seed).agent for seed in range(3)]
+    twins = copy.deepcopy(members)
+    stack = stacked_agent(members, [torch.Generator() for _ in members])
+    greedy = torch.tensor([[0.5], [-1.9], [1.99]])   # near and inside the box's faces
+    for _ in range(5):
+        expected = np.stack([twin.with_ou_noise(action) for twin, action in zip(twins, greedy)])
+        assert bits(stack.with_ou_noise(greedy)) == bits(expected)
+
+
+def test_the_stacks_late_fusion_ranking_without_a_graph_is_the_forward_with_one():
+    config = RunConfig.build("ae", "Pendulum")
+    members = [Run(config, seed).agent for seed in range(2)]
+    stack = stacked_agent(members, [torch.Generator() for _ in members])
+    obs, actions = torch.randn(2, 4, 3), 2 * torch.rand(2, 4, 30, 1) - 1
+    q_of = stack.q_of_actions(stack.net, obs, stack.expert_features(stack.net, obs))
+    with torch.no_grad():
+        ranked = q_of(actions)   # summed, rectified and weighed in place
+    assert torch.equal(ranked, q_of(actions).detach())
 
 
 def test_runs_leave_denormal_flushing_off():

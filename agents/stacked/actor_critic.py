@@ -49,11 +49,7 @@ class StackedActorCritic(StackedAgent):
         self.critic_optimizer = StackedAdam(self.critic.all(), [m.critic_optimizer for m in self.members])
 
     @staticmethod
-    def evaluates_deterministically(params) -> bool:
-        return params.eval_action == "mean"
-
-    @staticmethod
-    def evaluates_by_sampling(params) -> bool:
+    def evaluation_draws(params) -> bool:
         return params.eval_action == "sample"
 
     # -- the networks, every member at once: inputs [S, B, ...] ------------------------------------

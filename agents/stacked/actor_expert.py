@@ -62,10 +62,6 @@ class StackedActorExpert(StackedAgent):
         self.expert_optimizer = StackedAdam.of_stack(
             self.net, first.net, [m.expert_optimizer for m in self.members])
 
-    @staticmethod
-    def evaluates_deterministically(params) -> bool:
-        return True   # the greedy action, and gradient ascent from it: no random number
-
     # -- the networks, every member at once: inputs [S, B, ...] ------------------------------------
     def actor_features(self, p: StackedParameters, obs: torch.Tensor) -> torch.Tensor:
         return networks.state_features(p, "actor_state", obs)
@@ -110,7 +106,7 @@ class StackedActorExpert(StackedAgent):
         s = torch.from_numpy(obs).unsqueeze(1)
         if self.params.exploration == "ou":
             greedy = self.greedy(self.net, s)[:, 0]
-            return np.stack([member.with_ou_noise(action) for member, action in zip(self.members, greedy)])
+            return self.with_ou_noise(greedy)
         return self.sample(self.policy(self.net, self.actor_features(self.net, s)), 1)[:, 0, 0].numpy()
 
     @torch.no_grad()

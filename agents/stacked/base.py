@@ -7,6 +7,7 @@ import contextlib
 import dataclasses
 from typing import Any, ClassVar, Iterator, Sequence
 
+import numpy as np
 import torch
 
 from agents.params import evaluation_choices
@@ -24,11 +25,11 @@ class StackedAgent:
     trained_stacks: ClassVar[tuple[str, ...]] = ()
 
     @staticmethod
-    def evaluates_by_sampling(params) -> bool:
-        """Whether the stack evaluates this configuration with random draws (a sampled action, or a
-        search from random starts), each member's from its own evaluation generator
-        (``sampled_evaluation_actions``); an agent whose evaluation draws says so, every other
-        evaluates deterministically or with its run's own agent."""
+    def evaluation_draws(params) -> bool:
+        """Whether this configuration's evaluation draws random numbers (a sampled action, or a
+        search from random starts): the stack then evaluates it by ``sampled_evaluation_actions``,
+        each member's draws from its own evaluation generator; otherwise by
+        ``evaluation_actions``, deterministically. An agent whose evaluation draws says so."""
         return False
 
     def evaluation_params(self, params):
@@ -46,6 +47,15 @@ class StackedAgent:
             yield
         finally:
             self.params = trained_with
+
+    def with_ou_noise(self, greedy: torch.Tensor) -> np.ndarray:
+        """Every member's greedy action [S, D] plus its episode's OU noise, clipped to the box, as
+        ``Agent.with_ou_noise`` gives each: one draw per member from its own process, then the
+        sum and the clip for all members at once (element by element, so the same numbers)."""
+        first = self.members[0]
+        noise = np.stack([member.ou.sample() for member in self.members])
+        noisy = greedy.detach().numpy().astype(np.float64) + noise
+        return np.clip(noisy, first.low.numpy(), first.high.numpy()).astype(np.float32)
 
     def write_policy(self, member: int) -> None:
         """Member ``member``'s current policy into its agent (enough to evaluate it)."""

@@ -49,16 +49,16 @@ class StackedDDPG(StackedAgent):
     # -- the network, every member at once: inputs [S, B, ...] -------------------------------------
     @staticmethod
     def features(p: StackedParameters, obs: torch.Tensor) -> torch.Tensor:
-        return F.relu(linear(obs, p, "shared.fc"))
+        return F.relu(linear(obs, p, "shared.fc"), inplace=True)
 
     def policy(self, p: StackedParameters, features: torch.Tensor) -> torch.Tensor:
-        hidden = F.relu(linear(features, p, "actor_hidden"))
+        hidden = F.relu(linear(features, p, "actor_hidden"), inplace=True)
         return squash_to_box(linear(hidden, p, "actor_out"), self.center, self.half_range)
 
     @staticmethod
     def q(p: StackedParameters, features: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """concat(features, a) -> FC 200 -> ReLU -> 1, as [S, B]."""
-        hidden = F.relu(linear(torch.cat([features, actions], dim=-1), p, "critic.fuse"))
+        hidden = F.relu(linear(torch.cat([features, actions], dim=-1), p, "critic.fuse"), inplace=True)
         return linear(hidden, p, "critic.out").squeeze(-1)
 
     # -- acting ------------------------------------------------------------------------------------
@@ -66,11 +66,7 @@ class StackedDDPG(StackedAgent):
     def act(self, obs: np.ndarray) -> np.ndarray:
         """One exploratory action per member, from observations [S, obs_dim]."""
         greedy = self.policy(self.net, self.features(self.net, torch.from_numpy(obs).unsqueeze(1)))[:, 0]
-        return np.stack([member.with_ou_noise(action) for member, action in zip(self.members, greedy)])
-
-    @staticmethod
-    def evaluates_deterministically(params) -> bool:
-        return True  # mu(s): evaluation_actions draws no random number
+        return self.with_ou_noise(greedy)
 
     @torch.no_grad()
     def evaluation_actions(self, obs: torch.Tensor) -> torch.Tensor:

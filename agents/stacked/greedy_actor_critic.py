@@ -55,10 +55,6 @@ class StackedGreedyActorCritic(StackedAgent):
                                               [m.proposal_optimizer for m in self.members])
         self.critic_optimizer = StackedAdam(self.critic.all(), [m.critic_optimizer for m in self.members])
 
-    @staticmethod
-    def evaluates_deterministically(params) -> bool:
-        return True   # the Actor's mean: evaluation_actions draws no random number
-
     # -- the networks, every member at once: inputs [S, B, ...] ------------------------------------
     def outputs(self, p: StackedParameters, obs: torch.Tensor) -> torch.Tensor:
         return networks.mixture_outputs(p, "head", networks.state_features(p, "state", obs))

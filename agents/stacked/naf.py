@@ -44,18 +44,14 @@ class StackedNAF(StackedAgent):
         self.target = StackedParameters([m.target for m in self.members], requires_grad=False)
         self.optimizer = StackedAdam(self.net.all(), [m.optimizer for m in self.members])
 
-    @staticmethod
-    def evaluates_deterministically(params) -> bool:
-        return True   # mu(s): evaluation_actions draws no random number
-
     # -- the network, every member at once: inputs [S, B, ...] -------------------------------------
     def forward(self, p: StackedParameters, obs: torch.Tensor
                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """mu [S, B, D], V [S, B] and the lower-triangular L [S, B, D, D]."""
         features = networks.state_features(p, "shared", obs)
-        mu = squash_to_box(linear(F.relu(linear(features, p, "mu_hidden")), p, "mu_out"),
+        mu = squash_to_box(linear(F.relu(linear(features, p, "mu_hidden"), inplace=True), p, "mu_out"),
                            self.center, self.half_range)
-        v = linear(F.relu(linear(features, p, "v_hidden")), p, "v_out").squeeze(-1)
+        v = linear(F.relu(linear(features, p, "v_hidden"), inplace=True), p, "v_out").squeeze(-1)
         entries = linear(features, p, "l_out")
         d = self.action_dim
         lower = torch.diag_embed(torch.exp(entries[..., :d].clamp(-LOG_DIAGONAL_BOUND, LOG_DIAGONAL_BOUND)))

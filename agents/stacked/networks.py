@@ -19,7 +19,7 @@ from agents.torch_internals import foreach_lerp_
 
 def state_features(p: StackedParameters, prefix: str, obs: torch.Tensor) -> torch.Tensor:
     """A ``StateLayer``: state -> FC 200 -> ReLU."""
-    return F.relu(linear(obs, p, prefix + ".fc"))
+    return F.relu(linear(obs, p, prefix + ".fc"), inplace=True)
 
 
 def late_fusion_q(p: StackedParameters, prefix: str, features: torch.Tensor, action_dim: int
@@ -36,8 +36,13 @@ def late_fusion_q(p: StackedParameters, prefix: str, features: torch.Tensor, act
         # One action dimension: an outer product, a third of a batched product's time.
         action_part = rows * w_action if action_dim == 1 else torch.bmm(rows, w_action)
         per_state = state_part.unsqueeze(-2) if actions.dim() == 4 else state_part
-        hidden = F.relu(action_part.view(*actions.shape[:-1], -1) + per_state)
-        values = linear(hidden.view(members, -1, hidden.shape[-1]), p, prefix + ".out")
+        hidden = action_part.view(*actions.shape[:-1], -1)
+        # Without a graph (a ranking of sampled actions: [S, B, N, 200] activations), the fused
+        # layer is summed, rectified and weighed in the action part's own memory: the same
+        # numbers in half the time. With one, autograd needs each intermediate as it was.
+        in_place = not torch.is_grad_enabled()
+        hidden = F.relu(hidden.add_(per_state), inplace=True) if in_place else F.relu(hidden + per_state)
+        values = linear(hidden.view(members, -1, hidden.shape[-1]), p, prefix + ".out", overwrite=in_place)
         return values.view(actions.shape[:-1])
     return q
 
@@ -61,16 +66,17 @@ def picnn_convex_part(p: StackedParameters, prefix: str, obs: torch.Tensor, feat
 
     u2 = layer("u2", features)
     y0_gate, u0 = layer("y0_gate", obs), layer("u0", obs)
-    z1_gate, y1_gate = F.relu(layer("z1_gate", features)), layer("y1_gate", features)
+    z1_gate, y1_gate = F.relu(layer("z1_gate", features), inplace=True), layer("y1_gate", features)
     u1 = layer("u1", features)
-    z2_gate, y2_gate, u2_out = F.relu(layer("z2_gate", u2)), layer("y2_gate", u2), layer("u2_out", u2)
+    z2_gate = F.relu(layer("z2_gate", u2), inplace=True)
+    y2_gate, u2_out = layer("y2_gate", u2), layer("u2_out", u2)
 
     def convex(actions: torch.Tensor) -> torch.Tensor:
         def per_action(t: torch.Tensor) -> torch.Tensor:
             return t.unsqueeze(-2) if actions.dim() == obs.dim() + 1 else t
-        z1 = F.relu(layer("y0", actions * per_action(y0_gate)) + per_action(u0))
+        z1 = F.relu(layer("y0", actions * per_action(y0_gate)) + per_action(u0), inplace=True)
         z2 = F.relu(layer("z1", z1 * per_action(z1_gate)) + layer("y1", actions * per_action(y1_gate))
-                    + per_action(u1))
+                    + per_action(u1), inplace=True)
         f = (layer("z2", z2 * per_action(z2_gate)) + layer("y2", actions * per_action(y2_gate))
              + per_action(u2_out))
         return f.squeeze(-1)
@@ -86,7 +92,7 @@ def project_picnn(p: StackedParameters, prefix: str) -> None:
 
 def mixture_outputs(p: StackedParameters, prefix: str, features: torch.Tensor) -> torch.Tensor:
     """A ``MixturePolicyHead``'s hidden and output layers: the tanh outputs [S, B, 2KD + K]."""
-    return torch.tanh(linear(F.relu(linear(features, p, prefix + ".fc")), p, prefix + ".out"))
+    return torch.tanh(linear(F.relu(linear(features, p, prefix + ".fc"), inplace=True), p, prefix + ".out"))
 
 
 def greedy(head: MixturePolicyHead, outputs: torch.Tensor) -> torch.Tensor:

@@ -44,10 +44,6 @@ class StackedOptimalQ(StackedAgent):
         self.q_target = StackedParameters([m.q_target for m in self.members], requires_grad=False)
         self.optimizer = StackedAdam(self.q.all(), [m.optimizer for m in self.members])
 
-    @staticmethod
-    def evaluates_deterministically(params) -> bool:
-        return True   # the grid's argmax: evaluation_actions draws no random number
-
     # -- the network, every member at once: inputs [S, B, ...] -------------------------------------
     def q_of_actions(self, p: StackedParameters, obs: torch.Tensor):
         """Q at states [S, B, obs_dim] as a function of actions [S, B, D] or [S, B, N, D]."""
@@ -73,7 +69,7 @@ class StackedOptimalQ(StackedAgent):
     def act(self, obs: np.ndarray) -> np.ndarray:
         """One exploratory action per member, from observations [S, obs_dim]."""
         greedy = self.grid_max(self.q, torch.from_numpy(obs).unsqueeze(1))[1][:, 0]
-        return np.stack([member.with_ou_noise(action) for member, action in zip(self.members, greedy)])
+        return self.with_ou_noise(greedy)
 
     @torch.no_grad()
     def evaluation_actions(self, obs: torch.Tensor) -> torch.Tensor:

@@ -82,9 +82,15 @@ class StackedParameters:
             parameter.copy_(member_view(self.tensors[name], member, parameter))
 
 
-def linear(x: torch.Tensor, parameters: StackedParameters, layer: str) -> torch.Tensor:
+def linear(x: torch.Tensor, parameters: StackedParameters, layer: str, overwrite: bool = False
+           ) -> torch.Tensor:
     """The layer named ``layer`` for every member: x [S, ..., in] -> [S, ..., out] (a layer made
-    without a bias, as the PICNN's, adds none)."""
+    without a bias, as the PICNN's, adds none). ``overwrite``: x is a temporary of the caller's,
+    outside any graph, which a one-output layer may weigh in place.
+
+    The output is a fresh tensor that no operation keeps for its backward pass, so a caller may
+    rectify it in place (``F.relu(..., inplace=True)``: the same numbers and gradients, one pass
+    over memory fewer)."""
     weight, bias = parameters[layer + ".weight"], parameters.tensors.get(layer + ".bias")
     outputs = parameters.outputs[layer + ".weight"]
     rows = x if x.dim() == 3 else x.reshape(x.shape[0], -1, x.shape[-1])
@@ -92,7 +98,8 @@ def linear(x: torch.Tensor, parameters: StackedParameters, layer: str) -> torch.
         # One output column (a value head): products and a sum along each row, forward and
         # backward faster than a batched product of one column from 10 rows up (5 to 7 times at
         # the 960 rows of a ranking of sampled actions), and a row's bits are its own.
-        y = (rows * weight.transpose(1, 2)).sum(-1, keepdim=True)
+        weighed = rows.mul_(weight.transpose(1, 2)) if overwrite else rows * weight.transpose(1, 2)
+        y = weighed.sum(-1, keepdim=True)
         y = y if bias is None else y + bias
     else:
         y = torch.bmm(rows, weight) if bias is None else torch.baddbmm(bias, rows, weight)

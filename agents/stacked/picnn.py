@@ -47,12 +47,8 @@ class StackedPICNN(StackedAgent):
         self.discarded_draws = torch.Generator().manual_seed(0)
 
     @staticmethod
-    def evaluates_deterministically(params) -> bool:
-        return False   # bundle entropy starts at a random action: sampled_evaluation_actions
-
-    @staticmethod
-    def evaluates_by_sampling(params) -> bool:
-        return True
+    def evaluation_draws(params) -> bool:
+        return True   # bundle entropy starts at a random action: sampled_evaluation_actions
 
     # -- the network, every member at once: inputs [S, B, ...] -------------------------------------
     def q_value(self, p: StackedParameters, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
@@ -79,7 +75,7 @@ class StackedPICNN(StackedAgent):
     def act(self, obs: np.ndarray) -> np.ndarray:
         """One exploratory action per member, from observations [S, obs_dim]."""
         greedy = self.argmax(self.q, torch.from_numpy(obs).unsqueeze(1), self.generators)[:, 0]
-        return np.stack([member.with_ou_noise(action) for member, action in zip(self.members, greedy)])
+        return self.with_ou_noise(greedy)
 
     @torch.no_grad()
     def sampled_evaluation_actions(self, obs: torch.Tensor, generators: Sequence[torch.Generator]

@@ -52,12 +52,8 @@ class StackedQTOpt(StackedAgent):
         self.discarded_draws = torch.Generator().manual_seed(0)
 
     @staticmethod
-    def evaluates_deterministically(params) -> bool:
-        return False   # the evaluation searches by CEM, which samples: sampled_evaluation_actions
-
-    @staticmethod
-    def evaluates_by_sampling(params) -> bool:
-        return True
+    def evaluation_draws(params) -> bool:
+        return True   # the evaluation searches by CEM, which samples: sampled_evaluation_actions
 
     # -- the network, every member at once: inputs [S, B, ...] -------------------------------------
     def q_of_actions(self, p: StackedParameters, obs: torch.Tensor) -> Callable[[torch.Tensor], torch.Tensor]:
@@ -99,7 +95,7 @@ class StackedQTOpt(StackedAgent):
         mixture = self.search(torch.from_numpy(obs).unsqueeze(1), self.generators)
         if self.params.exploration == "ou":
             greedy = self.heaviest_mean(mixture)[:, 0]
-            return np.stack([member.with_ou_noise(action) for member, action in zip(self.members, greedy)])
+            return self.with_ou_noise(greedy)
         return networks.sample(mixture, 1, self.generators)[:, 0, 0].numpy()
 
     @torch.no_grad()

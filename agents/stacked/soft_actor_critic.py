@@ -53,17 +53,13 @@ class StackedSoftActorCritic(StackedAgent):
                                            [m.value_optimizer for m in self.members])
 
     @staticmethod
-    def evaluates_deterministically(params) -> bool:
-        return params.eval_action == "mean"
-
-    @staticmethod
-    def evaluates_by_sampling(params) -> bool:
+    def evaluation_draws(params) -> bool:
         return params.eval_action == "sample"
 
     # -- the networks, every member at once: inputs [S, B, ...] ------------------------------------
     def mean_and_log_std(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         p = self.policy
-        hidden = F.relu(linear(F.relu(linear(obs, p, "state.fc")), p, "hidden"))
+        hidden = F.relu(linear(F.relu(linear(obs, p, "state.fc"), inplace=True), p, "hidden"), inplace=True)
         return linear(hidden, p, "mean"), self.params.log_std_scale * torch.tanh(linear(hidden, p, "log_std"))
 
     def noise(self, rows: int, generators: Sequence[torch.Generator] | None = None) -> torch.Tensor:
@@ -79,13 +75,13 @@ class StackedSoftActorCritic(StackedAgent):
                                                                                  self.half_range)
 
     def q_value(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
-        features = F.relu(linear(obs, self.q, "state.fc"))
-        hidden = F.relu(linear(torch.cat([features, actions], dim=-1), self.q, "head.fuse"))
+        features = F.relu(linear(obs, self.q, "state.fc"), inplace=True)
+        hidden = F.relu(linear(torch.cat([features, actions], dim=-1), self.q, "head.fuse"), inplace=True)
         return linear(hidden, self.q, "head.out").squeeze(-1)
 
     @staticmethod
     def value(p: StackedParameters, obs: torch.Tensor) -> torch.Tensor:
-        hidden = F.relu(linear(F.relu(linear(obs, p, "0")), p, "2"))
+        hidden = F.relu(linear(F.relu(linear(obs, p, "0"), inplace=True), p, "2"), inplace=True)
         return linear(hidden, p, "4").squeeze(-1)
 
     # -- acting ------------------------------------------------------------------------------------

@@ -51,19 +51,16 @@ class StackedSoftQLearning(StackedAgent):
         self.sampler_optimizer = StackedAdam(self.sampler.all(), [m.sampler_optimizer for m in self.members])
 
     @staticmethod
-    def evaluates_deterministically(params) -> bool:
-        return False   # the evaluation samples: sampled_evaluation_actions
-
-    @staticmethod
-    def evaluates_by_sampling(params) -> bool:
-        return True
+    def evaluation_draws(params) -> bool:
+        return True   # a sampled action: sampled_evaluation_actions
 
     # -- the networks, every member at once: inputs [S, B, ...] or [S, B, N, ...] ------------------
     @staticmethod
     def mlp(p: StackedParameters, x: torch.Tensor) -> torch.Tensor:
         """FC 200 -> ReLU -> FC 200 -> ReLU -> FC, as ``agents.networks.mlp`` numbers its layers."""
         rows = x.reshape(x.shape[0], -1, x.shape[-1])
-        out = linear(F.relu(linear(F.relu(linear(rows, p, "0")), p, "2")), p, "4")
+        hidden = F.relu(linear(F.relu(linear(rows, p, "0"), inplace=True), p, "2"), inplace=True)
+        out = linear(hidden, p, "4")
         return out.view(*x.shape[:-1], -1)
 
     def q_value(self, p: StackedParameters, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
@@ -81,7 +78,7 @@ class StackedSoftQLearning(StackedAgent):
         """One sampler output per member plus its OU noise, from observations [S, obs_dim]."""
         states = torch.from_numpy(obs).unsqueeze(1)
         actions = self.squash(states, member_draws(torch.randn, self.generators, 1, self.action_dim))[:, 0]
-        return np.stack([member.with_ou_noise(action) for member, action in zip(self.members, actions)])
+        return self.with_ou_noise(actions)
 
     @torch.no_grad()
     def sampled_evaluation_actions(self, obs: torch.Tensor, generators: Sequence[torch.Generator]

@@ -41,14 +41,10 @@ class StackedWireFitting(StackedAgent):
         self.target = StackedParameters([m.target for m in self.members], requires_grad=False)
         self.optimizer = StackedAdam(self.net.all(), [m.optimizer for m in self.members])
 
-    @staticmethod
-    def evaluates_deterministically(params) -> bool:
-        return True   # a_best(s): evaluation_actions draws no random number
-
     # -- the network, every member at once: inputs [S, B, ...] -------------------------------------
     def wires(self, p: StackedParameters, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Control-point actions [S, B, m, D] and values [S, B, m]."""
-        h = F.relu(linear(F.relu(linear(obs, p, "body.0")), p, "body.2"))
+        h = F.relu(linear(F.relu(linear(obs, p, "body.0"), inplace=True), p, "body.2"), inplace=True)
         unit = torch.tanh(linear(h, p, "point_actions")).view(*obs.shape[:2], -1, self.action_dim)
         return to_box(unit, self.center, self.half_range), linear(h, p, "point_values")
 
@@ -67,7 +63,7 @@ class StackedWireFitting(StackedAgent):
     def act(self, obs: np.ndarray) -> np.ndarray:
         """One exploratory action per member, from observations [S, obs_dim]."""
         greedy = self.best_action(self.net, torch.from_numpy(obs).unsqueeze(1))[:, 0]
-        return np.stack([member.with_ou_noise(action) for member, action in zip(self.members, greedy)])
+        return self.with_ou_noise(greedy)
 
     @torch.no_grad()
     def evaluation_actions(self, obs: torch.Tensor) -> torch.Tensor:
