@@ -15,9 +15,11 @@ from __future__ import annotations
 import _standalone  # noqa: F401  (first: takes this folder off sys.path)
 
 import argparse
-import multiprocessing
+import json
 import os
 import statistics
+import subprocess
+import sys
 import time
 
 import torch
@@ -56,7 +58,7 @@ def rate(operands, flops: int) -> float:
     return flops / statistics.median(blocks) / 1e9
 
 
-def measure(_: int = 0) -> list[float]:
+def measure() -> list[float]:
     torch.set_num_threads(1)
     torch.manual_seed(0)
     return [rate(make(), flops) for _, make, flops in SHAPES]
@@ -65,13 +67,18 @@ def measure(_: int = 0) -> list[float]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--procs", type=int, default=1, help="processes measuring at once")
+    parser.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
+    if args.child:   # one of --procs processes: its rates as JSON
+        print(json.dumps(measure()))
+        return
     print(f"load average before: {' '.join(f'{x:.1f}' for x in os.getloadavg())}")
     if args.procs == 1:
         rates = [measure()]
-    else:
-        with multiprocessing.get_context("spawn").Pool(args.procs) as pool:
-            rates = pool.map(measure, range(args.procs))
+    else:   # fresh interpreters started together, as a worker's processes are
+        children = [subprocess.Popen([sys.executable, __file__, "--child"], stdout=subprocess.PIPE, text=True)
+                    for _ in range(args.procs)]
+        rates = [json.loads(child.communicate()[0]) for child in children]
     for k, (name, _, _) in enumerate(SHAPES):
         each = ", ".join(f"{r[k]:.1f}" for r in rates)
         print(f"{name:<42} {each} GFLOP/s" + (" (each process)" if args.procs > 1 else ""))
