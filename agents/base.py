@@ -130,7 +130,12 @@ class Agent:
 
     def with_ou_noise(self, action: torch.Tensor) -> np.ndarray:
         """A greedy action plus the episode's OU noise, clipped to the action box."""
-        noisy = action.detach().numpy().astype(np.float64) + self.ou.sample()
+        return self.noisy_in_box(action, self.ou.sample())
+
+    def noisy_in_box(self, actions: torch.Tensor, noise: np.ndarray) -> np.ndarray:
+        """Greedy actions (any leading shape) plus exploration noise in float64, clipped to the
+        action box, as float32: element by element, so a group's rows get each member's numbers."""
+        noisy = actions.detach().numpy().astype(np.float64) + noise
         return np.clip(noisy, self.low.numpy(), self.high.numpy()).astype(np.float32)
 
     def parameters_finite(self) -> bool:

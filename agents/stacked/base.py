@@ -52,10 +52,7 @@ class StackedAgent:
         """Every member's greedy action [S, D] plus its episode's OU noise, clipped to the box, as
         ``Agent.with_ou_noise`` gives each: one draw per member from its own process, then the
         sum and the clip for all members at once (element by element, so the same numbers)."""
-        first = self.members[0]
-        noise = np.stack([member.ou.sample() for member in self.members])
-        noisy = greedy.detach().numpy().astype(np.float64) + noise
-        return np.clip(noisy, first.low.numpy(), first.high.numpy()).astype(np.float32)
+        return self.members[0].noisy_in_box(greedy, np.stack([member.ou.sample() for member in self.members]))
 
     def write_policy(self, member: int) -> None:
         """Member ``member``'s current policy into its agent (enough to evaluate it)."""
