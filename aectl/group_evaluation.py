@@ -75,10 +75,11 @@ def evaluate_together(pairs: Sequence[tuple[int, Evaluated]], slots: Sequence[in
 
     def act(obs: np.ndarray) -> np.ndarray:
         # One stacked forward per pass and batch of evaluation episodes.
-        by_member = torch.from_numpy(obs).reshape(len(members), n, -1)
+        by_member = torch.from_numpy(obs).to(stack.device).reshape(len(members), n, -1)
         actions = np.zeros((len(members), n, stack.action_dim), dtype=np.float32)
         for rows, taken, params, generators in passes:
-            if rows == taken == whole:   # a full group's one pass: every member at its own slot
+            full = rows == taken == whole   # a full group's one pass: every member at its own slot
+            if full:
                 padded = by_member
             else:
                 padded = by_member.new_zeros((width, *by_member.shape[1:]))
@@ -86,7 +87,7 @@ def evaluate_together(pairs: Sequence[tuple[int, Evaluated]], slots: Sequence[in
             with stack.evaluating_with(params):
                 computed = (stack.evaluation_actions(padded) if generators is None
                             else stack.sampled_evaluation_actions(padded, generators))
-            actions[rows] = computed[taken].numpy()
+            actions[rows] = stack.on_host(computed if full else computed[taken])
         bad = ~np.isfinite(actions).reshape(len(members), -1).all(axis=1)
         non_finite[:] |= bad
         actions[bad] = 0.0   # a member whose policy diverged: its episodes go on, its result is void

@@ -38,12 +38,13 @@ import numpy as np
 import torch
 
 from aectl.config import GROUP_WIDTH, RunConfig
+from aectl.devices import resolve_device
 from aectl.evaluator import EvaluationStopped
 from aectl.group_evaluation import evaluate_together, evaluated_together
 from aectl.run_result import Diverged, RunResult
 from aectl.runner import Checkpoint, Run, RunInterrupted, flushing_denormals, restored_run
 from aectl.stopwatch import Stopwatch
-from agents.replay import StackedReplay
+from agents.replay import Batch, StackedReplay
 from agents.stacked import stacked_agent
 from agents.stacked.registry import per_member_params
 
@@ -74,11 +75,13 @@ class GroupRun:
 
     def __init__(self, members: Sequence[Member], width: int | None = None,
                  states: Sequence[dict | None] | None = None,
-                 on_progress: Callable[[int, int], None] | None = None):
+                 on_progress: Callable[[int, int], None] | None = None, device: str = "cpu"):
         """``width``: the configurations' protocol ``group_width``, else GROUP_WIDTH; ``states``: a
         checkpoint state per member, or None (a state that cannot be restored is logged and that
         member starts from step 0, as a single run does); ``on_progress(t, T)``: called after each
-        step with the first member's step."""
+        step with the first member's step; ``device``: where the stacked model computes ("cpu",
+        "cuda", "cuda:1"; aectl/devices.py); the runs' agents, environments and replay buffers
+        stay on the host, and a member's checkpoint is the same on any device."""
         if not members:
             raise ValueError("a group holds at least one run")
         width = width or members[0][0][0].protocol.get("group_width", GROUP_WIDTH)
@@ -107,7 +110,8 @@ class GroupRun:
         agents = [run.agent for run in self.runs]
         idle = [copy.deepcopy(agents[-1]) for _ in range(width - len(agents))]
         idle_generators = [generator_at(self.generators[-1].get_state()) for _ in idle]
-        self.stack = stacked_agent(agents + idle, self.generators + idle_generators)
+        stack = stacked_agent(agents + idle, self.generators + idle_generators)
+        self.stack = stack.to(resolve_device(device))
         self.live = [not run.finished for run in self.runs]
 
     @property
@@ -166,16 +170,20 @@ class GroupRun:
         """One stacked update; the live members that do not learn yet (a run that started beside
         resumed ones) come out of it as they went in."""
         stacked_batch = self.replay.sample(learners, self.width, self.protocol["batch_size"])
+        stacked_batch = Batch(*(field.to(self.stack.device) for field in stacked_batch))
         recorded = [i for i in learners if self.runs[i].diagnostics_due(self.runs[i].t)]
         resting = [i for i, alive in enumerate(self.live) if alive and i not in learners]
         with flushing_denormals(), self.stack.unchanged(resting, self.generators):
             losses, noted = self.stack.update(stacked_batch, record=bool(recorded))
+        # Read back once per update, not once per member: on a GPU each read waits for it.
+        member_losses = losses.tolist()
+        diagnostics = {name: value.tolist() for name, value in noted.items()}
         for i in learners:
-            if not math.isfinite(float(losses[i])):
+            if not math.isfinite(member_losses[i]):
                 self._diverge(i)
             elif i in recorded:
                 self.runs[i].evaluations.noted(self.runs[i].t,
-                                               {name: float(value[i]) for name, value in noted.items()})
+                                               {name: values[i] for name, values in diagnostics.items()})
 
     def _padded(self, items: list, members: list[int]) -> list:
         """``items`` of ``members`` placed at their slots of the full width; every other slot gets the
@@ -263,20 +271,21 @@ def generator_at(state: torch.Tensor) -> torch.Generator:
 
 
 def run_group(members: Sequence[Member], width: int | None = None, *,
-              should_stop: Callable[[], bool] | None = None) -> list[list[RunResult]]:
-    """Train and evaluate ``members`` (each: its configurations and seed) as one group; each
-    member's results, in order. Every member must be of one kind (``group_kind``)."""
-    with GroupRun(members, width) as group:
+              should_stop: Callable[[], bool] | None = None, device: str = "cpu") -> list[list[RunResult]]:
+    """Train and evaluate ``members`` (each: its configurations and seed) as one group on
+    ``device``; each member's results, in order. Every member must be of one kind (``group_kind``)."""
+    with GroupRun(members, width, device=device) as group:
         return group.train(should_stop)
 
 
 def run_one_in_group(configs: Sequence[RunConfig], seed: int, *,
                      should_stop: Callable[[], bool] | None = None,
                      on_progress: Callable[[int, int], None] | None = None,
-                     checkpoint: Checkpoint | None = None, state: dict | None = None) -> list[RunResult]:
+                     checkpoint: Checkpoint | None = None, state: dict | None = None,
+                     device: str = "cpu") -> list[RunResult]:
     """``aectl.runner.run_together`` for configurations whose protocol names a ``group_width``: the
     run trains alone in a group of that width (idle members beside it), so it gives the numbers it
     gives inside any group. A checkpoint that cannot be restored is ignored, as a single run
     ignores it."""
-    with GroupRun([(configs, seed)], states=[state], on_progress=on_progress) as group:
+    with GroupRun([(configs, seed)], states=[state], on_progress=on_progress, device=device) as group:
         return group.train(should_stop, [checkpoint])[0]

@@ -311,14 +311,15 @@ def run(config: RunConfig, seed: int, *, should_stop: Callable[[], bool] | None 
 def run_together(configs: Sequence[RunConfig], seed: int, *,
                  should_stop: Callable[[], bool] | None = None,
                  on_progress: Callable[[int, int], None] | None = None,
-                 checkpoint: Checkpoint | None = None) -> list[RunResult]:
+                 checkpoint: Checkpoint | None = None, device: str = "cpu") -> list[RunResult]:
     """``run`` for configurations that differ only in how they evaluate: one training, each
-    configuration's own result, in order (the same results as separate runs, see ``Run``)."""
+    configuration's own result, in order (the same results as separate runs, see ``Run``).
+    ``device``: where the group engine computes; a run outside it trains on the host."""
     state = checkpoint.load() if checkpoint is not None else None
     if configs[0].protocol.get("group_width"):  # the group engine, as a group of one
         from aectl.group_runner import run_one_in_group
         return run_one_in_group(configs, seed, should_stop=should_stop, on_progress=on_progress,
-                                checkpoint=checkpoint, state=state)
+                                checkpoint=checkpoint, state=state, device=device)
 
     with restored_run(configs, seed, state, on_progress) as this_run:
         this_run.train(should_stop, checkpoint)

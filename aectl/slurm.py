@@ -24,6 +24,7 @@ import sys
 from pathlib import Path
 
 from aectl.checkpoint import CHECKPOINTS_ENV, checkpoint_dir
+from aectl.devices import DEVICE_NAME
 
 SIGNAL_LEAD_S = 120          # Slurm warns the batch shell this long before the time limit
 MAX_MARGIN_S = 300           # the worker stops this long before the limit (less for short limits)
@@ -102,6 +103,7 @@ class ArrayOptions:
     setup: tuple[str, ...] = ()         # shell lines before the worker starts (module load, ...)
     sbatch_options: tuple[str, ...] = ()  # any further directives, e.g. "--partition=cpu"
     aectl: str | None = None
+    device: str = "cpu"                 # the workers' --device; a GPU is asked of Slurm per task
 
     def validate(self) -> None:
         if self.array < 1:
@@ -117,6 +119,8 @@ class ArrayOptions:
             raise SlurmError(f"bad --mem-per-cpu {self.mem_per_cpu!r}: use a number with K, M, G or T, "
                              "e.g. 2G")
         parse_time(self.time)
+        if not DEVICE_NAME.fullmatch(self.device):   # whether a node has one is the node's to say
+            raise SlurmError(f"--device must be cpu, cuda or cuda:N, got {self.device!r}")
         for option in self.sbatch_options:
             if not option.startswith("--"):
                 raise SlurmError(f"bad sbatch option {option!r}: write it as --name=value")
@@ -176,6 +180,9 @@ def directives(options: ArrayOptions) -> list[tuple[str, str]]:
         ("--chdir", options.chdir or os.getcwd()),
         ("--signal", f"B:TERM@{SIGNAL_LEAD_S}"),
     ]
+    asks_for_gpus = any(re.match(r"--(gres|gpus)", option) for option in options.sbatch_options)
+    if options.device != "cpu" and not asks_for_gpus:
+        pairs.append(("--gpus-per-task", "1"))   # else the cluster's own --gres=gpu:... says it
     for option in options.sbatch_options:
         key, _, value = option.partition("=")
         pairs.append((key, value))
@@ -187,6 +194,8 @@ def worker_command(options: ArrayOptions) -> list[str]:
     if options.sweep:
         command += ["--sweep", options.sweep]
     command += ["--procs", str(options.procs), "--max-time", str(worker_time(options.limit_s))]
+    if options.device != "cpu":
+        command += ["--device", options.device]
     return command
 
 

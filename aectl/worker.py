@@ -46,6 +46,7 @@ from sqlalchemy.exc import SQLAlchemyError
 from aectl import queue
 from aectl.checkpoint import DEFAULT_INTERVAL_S, CheckpointStore
 from aectl.db import DatabaseError
+from aectl.devices import describe_device, resolve_device
 from aectl.outages import DEFAULT_LIMIT_S, GaveUp, Outages
 from aectl.progress import Progress, ProgressReader, eta_text, running_summary
 
@@ -68,6 +69,7 @@ class WorkerOptions:
     checkpoint_every_s: float | None = DEFAULT_INTERVAL_S  # 0 or None: no checkpoints at all
     share_training: bool = True        # claim a job's evaluation variants with it and train once
     outage_limit_s: float = DEFAULT_LIMIT_S  # how long to retry an unreachable or locked database
+    device: str = "cpu"                # where the group engine computes (aectl/devices.py)
 
 
 OUTCOMES = ("done", "failed", "released", "lost")
@@ -106,11 +108,12 @@ _VERSIONS: dict | None = None
 
 
 def provenance(worker_id: str, job: queue.ClaimedJob, resumed_at: list[int] | None = None,
-               trained_with: list[int] | None = None, group_with: list[int] | None = None) -> dict:
+               trained_with: list[int] | None = None, group_with: list[int] | None = None,
+               device: str = "cpu") -> dict:
     """Where and with what a result was produced: versions, host, process, Slurm ids, the steps
     the run was resumed from (empty for a run in one piece), the jobs whose results came from
-    the same training (empty for a run of its own) and the jobs of the other runs of its group
-    (the group engine; empty for a run trained alone)."""
+    the same training (empty for a run of its own), the jobs of the other runs of its group
+    (the group engine; empty for a run trained alone) and the device its model computed on."""
     global _VERSIONS
     if _VERSIONS is None:
         import platform
@@ -128,7 +131,8 @@ def provenance(worker_id: str, job: queue.ClaimedJob, resumed_at: list[int] | No
     slurm = {name.lower(): os.environ[name] for name in SLURM_VARIABLES if os.environ.get(name)}
     return {**_VERSIONS, "hostname": socket.gethostname(), "pid": os.getpid(), "worker": worker_id,
             "attempt": job.attempts, "resumed_at": list(resumed_at or []),
-            "trained_with": list(trained_with or []), "group_with": list(group_with or []), **slurm}
+            "trained_with": list(trained_with or []), "group_with": list(group_with or []),
+            "device": describe_device(device), **slurm}
 
 
 def _cpu_model() -> str:
@@ -345,11 +349,11 @@ def run_job(engine, members: list[list[queue.ClaimedJob]], worker_id: str, optio
         configs = [[config_of(job) for job in member] for member in members]
         if len(members) == 1:
             results = [run_together(configs[0], first.seed, checkpoint=checkpoints[0],
-                                    on_progress=heartbeat.report, should_stop=stop)]
+                                    on_progress=heartbeat.report, should_stop=stop, device=options.device)]
         else:  # each run resumes from its own checkpoint, or starts, beside the others
             states = [c.load() if c is not None else None for c in checkpoints]
             with GroupRun([(c, member[0].seed) for c, member in zip(configs, members)],
-                          states=states) as group:
+                          states=states, device=options.device) as group:
                 for run, member in zip(group.runs, members):
                     run.on_progress = heartbeat.reporter(member)
                 results = group.train(stop, checkpoints)
@@ -381,24 +385,26 @@ def run_job(engine, members: list[list[queue.ClaimedJob]], worker_id: str, optio
         log(f"{where}: FAILED {message}")
         return outcomes
     heartbeat.stop()
+    # A run outside the group engine (a protocol without a group width) trains on the host.
+    device = options.device if configs[0][0].protocol.get("group_width") else "cpu"
     outcomes = []
     for member, member_configs, member_results in zip(members, configs, results):
         group_with = [other[0].id for other in members if other is not member]
         for job, config, result in zip(member, member_configs, member_results):
             outcomes.append(record(engine, job, config, result, worker_id, log, store,
                                    trained_with=[other.id for other in member if other is not job],
-                                   group_with=group_with, db=db))
+                                   group_with=group_with, db=db, device=device))
     return outcomes
 
 
 def record(engine, job: queue.ClaimedJob, config, result, worker_id: str, log: Callable[[str], None],
            store: CheckpointStore | None, trained_with: list[int], db: Outages,
-           group_with: list[int] | None = None) -> str:
+           group_with: list[int] | None = None, device: str = "cpu") -> str:
     """Write one finished job's result ('done'), or report that its claim was lost ('lost')."""
     where = describe(job)
     resumed_at = getattr(result, "resumed_at", [])
     if not (db.call("finish", queue.finish, engine, job, result,
-                    provenance(worker_id, job, resumed_at, trained_with, group_with))
+                    provenance(worker_id, job, resumed_at, trained_with, group_with, device))
             or db.call("finish", queue.ended_by, engine, job, "done")):
         log(f"{where}: finished but its lease was lost; result discarded")
         return "lost"
@@ -472,6 +478,7 @@ def work_loop(options: WorkerOptions, stop: StopRequest, slots: JobSlots, tally:
               log: Callable[[str], None]) -> None:
     """Claim and run jobs until the queue is empty (or forever with --wait), a stop, or a limit."""
     engine = queue.open_queue(options.url)
+    resolve_device(options.device)  # in every process: a GPU's deterministic settings are per process
     worker_id = new_worker_id()
     store = CheckpointStore.for_database(options.url)  # once per process
     store.remove_stale_temporaries()  # left by workers killed mid-save

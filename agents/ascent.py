@@ -23,7 +23,7 @@ def ascend_q(q_of: Callable[[torch.Tensor], torch.Tensor], actions: torch.Tensor
     """Up to ``steps`` steps of a <- clip(a + lr * dQ/da); returns detached improved actions."""
     half_range = center_and_half_range(low, high)[1]
     a = actions.detach().clone()
-    active = torch.ones(a.shape[:-1], dtype=torch.bool)
+    active = torch.ones(a.shape[:-1], dtype=torch.bool, device=a.device)
     gradient = (getattr(q_of, "action_gradient", None) if fast.ENABLED else None) or (
         lambda actions: autograd_gradient(q_of, actions))
     for _ in range(steps):

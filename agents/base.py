@@ -135,7 +135,7 @@ class Agent:
     def noisy_in_box(self, actions: torch.Tensor, noise: np.ndarray) -> np.ndarray:
         """Greedy actions (any leading shape) plus exploration noise in float64, clipped to the
         action box, as float32: element by element, so a group's rows get each member's numbers."""
-        noisy = actions.detach().numpy().astype(np.float64) + noise
+        noisy = actions.detach().cpu().numpy().astype(np.float64) + noise
         return np.clip(noisy, self.low.numpy(), self.high.numpy()).astype(np.float32)
 
     def parameters_finite(self) -> bool:

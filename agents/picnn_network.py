@@ -209,13 +209,13 @@ def solve_bundle_dual(cuts: torch.Tensor, heights: torch.Tensor, steps: int = DU
     """
     batch, n, _ = cuts.shape
     if n == 1:
-        return torch.ones(batch, 1)
+        return torch.ones(batch, 1, device=cuts.device)
     g = cuts.double()
     c = g.sum(-1) + heights.double()
     c = c - c.max(-1, keepdim=True).values       # a constant shift of c does not move the argmin
-    lam = torch.full((batch, n), 1.0 / n, dtype=torch.float64)
-    ones = torch.ones(batch, n, 1, dtype=torch.float64)
-    fractions = LINE_SEARCH_SHRINK ** torch.arange(LINE_SEARCH_STEPS, dtype=torch.float64)
+    lam = torch.full((batch, n), 1.0 / n, dtype=torch.float64, device=g.device)
+    ones = torch.ones(batch, n, 1, dtype=torch.float64, device=g.device)
+    fractions = LINE_SEARCH_SHRINK ** torch.arange(LINE_SEARCH_STEPS, dtype=torch.float64, device=g.device)
 
     def barrier_objective(candidates: torch.Tensor, barrier: float) -> torch.Tensor:
         """phi - barrier * sum log lam, for candidates [B, J, n] -> [B, J]."""
@@ -242,7 +242,7 @@ def solve_bundle_dual(cuts: torch.Tensor, heights: torch.Tensor, steps: int = DU
         current = barrier_objective(lam.unsqueeze(1), barrier)                  # [B, 1]
         accepted = barrier_objective(trial, barrier) <= current + ARMIJO * lengths * decrease
         first = torch.where(accepted.any(-1), accepted.float().argmax(-1), LINE_SEARCH_STEPS - 1)
-        lam = trial[torch.arange(batch), first]
+        lam = trial[torch.arange(batch, device=g.device), first]
         lam = lam / lam.sum(-1, keepdim=True)    # round-off drifts off the plane when H is ill-conditioned
         barrier *= BARRIER_DECAY
     return lam.float()

@@ -32,6 +32,14 @@ FORKS = str(Path(__file__).with_name("cli_forks.py"))
 PARALLEL = 4   # processes at once: they wait on the disk as much as on the cores
 
 
+def _cuda_available() -> bool:
+    import torch
+    return torch.cuda.is_available()
+
+
+CUDA = _cuda_available()   # a machine with a GPU has no "no CUDA device" case
+
+
 @dataclasses.dataclass(frozen=True)
 class Case:
     id: str
@@ -184,6 +192,9 @@ WORKER = [
     case("max-jobs-zero", "worker --max-jobs 0", "--max-jobs"),
     case("max-attempts-zero", "worker --max-attempts 0", "--max-attempts"),
     case("worker-unknown-sweep", "worker --sweep nosuch", "nosuch"),
+    case("device-unknown", "worker --device gpu", "cpu, cuda or cuda:N"),
+    case("device-index-malformed", "worker --device cuda:x", "cpu, cuda or cuda:N"),
+    *([] if CUDA else [case("device-cuda-absent", "worker --device cuda", "no CUDA device")]),
     *on_every_damaged_database("worker", "worker"),
     case("worker-unknown-option", "worker --bogus", "--bogus"),
 ]

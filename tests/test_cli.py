@@ -91,7 +91,7 @@ def test_worker_runs_every_job_exactly_once(finished_db):
     provenance = json.loads(results[0].provenance)
     assert {"aectl", "torch", "numpy", "gymnasium", "mujoco", "python", "cpu", "hostname",
             "pid"} <= set(provenance)
-    assert provenance["cpu"]
+    assert provenance["cpu"] and provenance["device"] == "cpu"   # the group engine's default device
     summary = worker.stdout.strip().splitlines()[-1]
     assert summary.startswith("worker: 4 done, 0 failed, 0 released")
     assert "4 done, 0 failed" in summary.split("queue")[-1]

@@ -86,6 +86,21 @@ def test_sqlite_is_allowed_with_a_warning_and_made_absolute(tmp_path, monkeypatc
         slurm.ArrayOptions(db_url="sqlite:///runs/aectl.db", array=1))
 
 
+def test_a_gpu_array_asks_each_task_for_a_gpu_and_passes_the_device(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    base = {"db_url": "postgresql+psycopg://me@db/aectl", "device": "cuda"}
+    directives, argv = script_parts(slurm.render_script(slurm.ArrayOptions(**base)))
+    assert directives["--gpus-per-task"] == "1"
+    assert argv[argv.index("--device") + 1] == "cuda"
+    # A cluster that asks for GPUs its own way is not asked twice.
+    directives, argv = script_parts(slurm.render_script(slurm.ArrayOptions(
+        **base, sbatch_options=("--gres=gpu:a100:1",))))
+    assert directives["--gres"] == "gpu:a100:1" and "--gpus-per-task" not in directives
+    # On the host nothing changes: no GPU asked for, no --device passed.
+    directives, argv = script_parts(slurm.render_script(slurm.ArrayOptions(db_url=base["db_url"])))
+    assert "--gpus-per-task" not in directives and "--device" not in argv
+
+
 @pytest.mark.parametrize("text, seconds", [("30", 1800), ("30:15", 1815), ("03:00:00", 10800),
                                            ("2-00", 172800), ("1-12:30", 131400), ("1-00:00:05", 86405)])
 def test_slurm_time_formats(text, seconds):
@@ -98,6 +113,7 @@ def test_slurm_time_formats(text, seconds):
     (["--cpus-per-task", "2", "--procs-per-task", "3"], "--procs-per-task 3 exceeds --cpus-per-task 2"),
     (["--mem-per-cpu", "lots"], "bad --mem-per-cpu 'lots'"),
     (["--sweep", "missing"], "no sweep named 'missing'"),
+    (["--device", "gpu"], "--device must be cpu, cuda or cuda:N"),
 ])
 def test_bad_options_are_one_line_errors(cli, sqlite_url, args, message):
     if args[0] == "--sweep":

@@ -39,6 +39,11 @@ def slurm(
         help="write the script to this file (default: print it, or pipe it to sbatch with --submit)")] = None,
     submit: Annotated[bool, typer.Option(
         "--submit", help="submit the array with sbatch and print its job id")] = False,
+    device: Annotated[str, typer.Option(
+        "--device", metavar="DEVICE",
+        help="the workers' --device (cpu, cuda or cuda:N); with a GPU each task asks for one "
+             "(--gpus-per-task=1) unless an --sbatch-option asks in the cluster's own way "
+             "(--gres=gpu:...)")] = "cpu",
     db: DbOption = None,
 ) -> None:
     """Write an sbatch job-array script whose tasks run `aectl worker` until the queue is empty.
@@ -63,7 +68,7 @@ def slurm(
         options = slurm_script.ArrayOptions(
             db_url=url, sweep=sweep, array=array, time=time, account=account, cpus_per_task=cpus_per_task,
             mem_per_cpu=mem_per_cpu, procs_per_task=procs_per_task, job_name=job_name,
-            setup=tuple(setup or ()), sbatch_options=tuple(sbatch_option or ()))
+            setup=tuple(setup or ()), sbatch_options=tuple(sbatch_option or ()), device=device)
         try:
             options.validate()
         except slurm_script.SlurmError as error:

@@ -39,6 +39,11 @@ def worker(
         "--db-outage-limit", metavar="SECONDS",
         help="while the database is unreachable or locked, retry for up to this long (training goes on "
              "meanwhile), then exit 2; 0: exit at the first failure")] = 600.0,
+    device: Annotated[str, typer.Option(
+        "--device", metavar="DEVICE",
+        help="cpu, cuda or cuda:N: where the group engine computes; on a GPU a run's numbers are "
+             "reproducible on the same kind of GPU with the same group width (its provenance names "
+             "the device)")] = "cpu",
     db: DbOption = None,
 ) -> None:
     """Claim jobs from the queue, run them, and record their results.
@@ -50,8 +55,12 @@ def worker(
     Many workers on many machines can share one PostgreSQL database. A database restart is waited
     out (--db-outage-limit): the worker logs when the outage starts and ends, and goes on.
 
+    On a GPU (--device cuda) give the sweep a wider group (its protocol's group_width, say 256):
+    one process then trains hundreds of runs at once.
+
     Example: aectl worker --procs 4 --sweep bimodal-ae --max-time 3500
     """
+    from aectl.devices import resolve_device
     from aectl.worker import WorkerOptions, default_procs, run_workers
 
     with user_errors():
@@ -62,13 +71,18 @@ def worker(
         check_seconds("--lease", lease)
         check_seconds("--checkpoint-every", checkpoint_every, zero_means="no checkpoints")
         check_seconds("--db-outage-limit", db_outage_limit, zero_means="no retries")
+        try:
+            resolve_device(device)
+        except ValueError as error:
+            raise UserError(str(error)) from None
         if lease > MOST_LEASE_S:
             raise UserError(f"--lease must be at most {MOST_LEASE_S:.0f} s (a week): a killed worker's job "
                             f"waits that long to be reclaimed; got {lease}")
         options = WorkerOptions(url=db, sweep=sweep, max_jobs=max_jobs, max_time=max_time, wait=wait,
                                 lease_s=lease, max_attempts=max_attempts,
                                 checkpoint_every_s=checkpoint_every or None,
-                                share_training=shared_training, outage_limit_s=db_outage_limit)
+                                share_training=shared_training, outage_limit_s=db_outage_limit,
+                                device=device)
         summary = run_workers(options, procs or default_procs())
     outcome = summary.outcomes
     counts = summary.counts

@@ -37,10 +37,7 @@ class StackedActorCritic(StackedAgent):
     trained_stacks = ("actor", "critic", "critic_target", "actor_optimizer", "critic_optimizer")
 
     def __init__(self, members: Sequence[ActorCritic], generators: Sequence[torch.Generator]):
-        self.members, self.generators = list(members), list(generators)
-        first = self.members[0]
-        self.params = first.params
-        self.action_dim = first.action_dim
+        first = self.take_members(members, generators)
         self.head = first.actor.head   # reads the mixture from its output layer, for any batch shape
         self.actor = StackedParameters([m.actor for m in self.members])
         self.critic = StackedParameters([m.critic for m in self.members])
@@ -68,8 +65,8 @@ class StackedActorCritic(StackedAgent):
     @torch.no_grad()
     def act(self, obs: np.ndarray) -> np.ndarray:
         """One sampled action per member, from observations [S, obs_dim]."""
-        policy = self.policy(torch.from_numpy(obs).unsqueeze(1))
-        return networks.sample(policy, 1, self.generators)[:, 0, 0].numpy()
+        policy = self.policy(self.observed(obs))
+        return self.on_host(networks.sample(policy, 1, self.generators)[:, 0, 0])
 
     @torch.no_grad()
     def evaluation_actions(self, obs: torch.Tensor) -> torch.Tensor:

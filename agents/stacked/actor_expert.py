@@ -45,11 +45,7 @@ class StackedActorExpert(StackedAgent):
     trained_stacks = ("net", "target", "actor_optimizer", "expert_optimizer")
 
     def __init__(self, members: Sequence[ActorExpert], generators: Sequence[torch.Generator]):
-        self.members, self.generators = list(members), list(generators)
-        first = self.members[0]
-        self.params = first.params
-        self.low, self.high = first.low, first.high
-        self.action_dim = first.action_dim
+        first = self.take_members(members, generators)
         self.num_elites = first.num_elites
         self.head = first.net.actor   # reads the mixture from its output layer, for any batch shape
         self.shared = first.net.shared
@@ -95,7 +91,8 @@ class StackedActorExpert(StackedAgent):
         """Replace the first ``uniform_fraction`` of each state's samples by uniform actions."""
         n_uniform = int(self.params.num_samples * self.params.uniform_fraction)
         if n_uniform:
-            uniform = networks.member_draws(torch.rand, self.generators, *samples[0, :, :n_uniform].shape)
+            uniform = networks.member_draws(torch.rand, self.generators, *samples[0, :, :n_uniform].shape,
+                                            device=self.device)
             samples[:, :, :n_uniform] = uniform_in_box(uniform, self.low, self.high)
         return samples
 
@@ -103,11 +100,12 @@ class StackedActorExpert(StackedAgent):
     @torch.no_grad()
     def act(self, obs: np.ndarray) -> np.ndarray:
         """One exploratory action per member, from observations [S, obs_dim]."""
-        s = torch.from_numpy(obs).unsqueeze(1)
+        s = self.observed(obs)
         if self.params.exploration == "ou":
             greedy = self.greedy(self.net, s)[:, 0]
             return self.with_ou_noise(greedy)
-        return self.sample(self.policy(self.net, self.actor_features(self.net, s)), 1)[:, 0, 0].numpy()
+        policy = self.policy(self.net, self.actor_features(self.net, s))
+        return self.on_host(self.sample(policy, 1)[:, 0, 0])
 
     @torch.no_grad()
     def evaluation_actions(self, obs: torch.Tensor) -> torch.Tensor:

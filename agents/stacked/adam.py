@@ -36,13 +36,15 @@ class StackedAdam:
         self.params = list(params)
         self.beta1, self.beta2 = group["betas"]
         self.eps = group["eps"]
-        self.lr = torch.tensor([o.param_groups[0]["lr"] for o in optimizers]).reshape(len(optimizers), 1, 1)
+        self.lr = torch.tensor([o.param_groups[0]["lr"] for o in optimizers],
+                               device=self.params[0].device).reshape(len(optimizers), 1, 1)
         self.exp_avgs = [torch.zeros_like(p) for p in self.params]
         self.exp_avg_sqs = [torch.zeros_like(p) for p in self.params]
         self.directions = [torch.zeros_like(p) for p in self.params]
         # Each member's step count k; its 0-d slices are the step tensors the kernel reads.
         self.steps = torch.tensor([self._load_member(member, optimizer)
-                                   for member, optimizer in enumerate(optimizers)], dtype=torch.float32)
+                                   for member, optimizer in enumerate(optimizers)], dtype=torch.float32,
+                                  device=self.params[0].device)
 
     @classmethod
     def of_stack(cls, stack: StackedParameters, module: torch.nn.Module,
@@ -80,7 +82,8 @@ class StackedAdam:
             for count in counts:
                 directions = [torch.zeros_like(p) for p in self.params]
                 exp_avgs, exp_avg_sqs = ([t.clone() for t in state] for state in before)
-                self._fused(directions, grads, exp_avgs, exp_avg_sqs, torch.tensor(count))
+                step = torch.tensor(count, device=self.steps.device)
+                self._fused(directions, grads, exp_avgs, exp_avg_sqs, step)
                 members = self.steps == count
                 for mine, computed in zip((*self.directions, *self.exp_avgs, *self.exp_avg_sqs),
                                           (*directions, *exp_avgs, *exp_avg_sqs)):
@@ -128,7 +131,9 @@ class StackedAdam:
                 optimizer.state.pop(p, None)
             return
         for p, m, v in zip(params, self.exp_avgs, self.exp_avg_sqs):
+            # On the member's own device (the host), whichever device the stack is on.
+            contiguous = torch.contiguous_format
             optimizer.state[p] = {
-                "step": self.steps[member].clone(),
-                "exp_avg": member_view(m, member, p).clone(memory_format=torch.contiguous_format),
-                "exp_avg_sq": member_view(v, member, p).clone(memory_format=torch.contiguous_format)}
+                "step": self.steps[member].to(p.device).clone(),
+                "exp_avg": member_view(m, member, p).to(p.device).clone(memory_format=contiguous),
+                "exp_avg_sq": member_view(v, member, p).to(p.device).clone(memory_format=contiguous)}

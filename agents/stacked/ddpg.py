@@ -32,11 +32,8 @@ class StackedDDPG(StackedAgent):
     trained_stacks = ("net", "target", "actor_optimizer", "critic_optimizer")
 
     def __init__(self, members: Sequence[DDPG], generators: Sequence[torch.Generator] = ()):
-        self.members = list(members)  # DDPG draws from numpy only: no torch generator is used
-        first = self.members[0]
-        self.params = first.params
+        first = self.take_members(members)  # DDPG draws from numpy only: no torch generator is used
         self.gamma, self.tau = first.params.gamma, first.params.tau
-        self.action_dim = first.action_dim
         self.center, self.half_range = first.net.center, first.net.half_range
         self.net = StackedParameters([m.net for m in self.members])
         self.target = StackedParameters([m.target for m in self.members], requires_grad=False)
@@ -65,7 +62,7 @@ class StackedDDPG(StackedAgent):
     @torch.no_grad()
     def act(self, obs: np.ndarray) -> np.ndarray:
         """One exploratory action per member, from observations [S, obs_dim]."""
-        greedy = self.policy(self.net, self.features(self.net, torch.from_numpy(obs).unsqueeze(1)))[:, 0]
+        greedy = self.policy(self.net, self.features(self.net, self.observed(obs)))[:, 0]
         return self.with_ou_noise(greedy)
 
     @torch.no_grad()

@@ -40,10 +40,7 @@ class StackedGreedyActorCritic(StackedAgent):
                       "proposal_optimizer", "critic_optimizer")
 
     def __init__(self, members: Sequence[GreedyActorCritic], generators: Sequence[torch.Generator]):
-        self.members, self.generators = list(members), list(generators)
-        first = self.members[0]
-        self.params = first.params
-        self.action_dim = first.action_dim
+        first = self.take_members(members, generators)
         self.num_elites = first.num_elites
         self.head = first.actor.head   # reads a policy from its output layer (the proposal's alike)
         self.actor = StackedParameters([m.actor for m in self.members])
@@ -72,8 +69,8 @@ class StackedGreedyActorCritic(StackedAgent):
     @torch.no_grad()
     def act(self, obs: np.ndarray) -> np.ndarray:
         """One action per member sampled from its Actor, from observations [S, obs_dim]."""
-        policy = self.policy(self.actor, torch.from_numpy(obs).unsqueeze(1))
-        return networks.sample(policy, 1, self.generators)[:, 0, 0].numpy()
+        policy = self.policy(self.actor, self.observed(obs))
+        return self.on_host(networks.sample(policy, 1, self.generators)[:, 0, 0])
 
     @torch.no_grad()
     def evaluation_actions(self, obs: torch.Tensor) -> torch.Tensor:

@@ -33,11 +33,7 @@ class StackedNAF(StackedAgent):
     trained_stacks = ("net", "target", "optimizer")
 
     def __init__(self, members: Sequence[NAF], generators: Sequence[torch.Generator]):
-        self.members, self.generators = list(members), list(generators)
-        first = self.members[0]
-        self.params = first.params
-        self.low, self.high = first.low, first.high
-        self.action_dim = first.action_dim
+        first = self.take_members(members, generators)
         self.center, self.half_range = first.net.center, first.net.half_range
         self.below_diagonal = first.net.below_diagonal
         self.net = StackedParameters([m.net for m in self.members])
@@ -63,11 +59,11 @@ class StackedNAF(StackedAgent):
     @torch.no_grad()
     def act(self, obs: np.ndarray) -> np.ndarray:
         """One exploratory action per member, from observations [S, obs_dim]."""
-        mu, _, lower = self.forward(self.net, torch.from_numpy(obs).unsqueeze(1))
-        z = member_draws(torch.randn, self.generators, *mu.shape[1:]).unsqueeze(-1)
+        mu, _, lower = self.forward(self.net, self.observed(obs))
+        z = member_draws(torch.randn, self.generators, *mu.shape[1:], device=self.device).unsqueeze(-1)
         noise = torch.linalg.solve_triangular(lower.transpose(-1, -2), z, upper=True).squeeze(-1)
         action = mu + self.params.exploration_scale ** 0.5 * noise
-        return torch.maximum(torch.minimum(action, self.high), self.low)[:, 0].numpy()
+        return self.on_host(torch.maximum(torch.minimum(action, self.high), self.low)[:, 0])
 
     @torch.no_grad()
     def evaluation_actions(self, obs: torch.Tensor) -> torch.Tensor:

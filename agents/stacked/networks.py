@@ -16,6 +16,8 @@ from agents.stacked.adam import StackedAdam
 from agents.stacked.parameters import StackedParameters, linear
 from agents.torch_internals import foreach_lerp_
 
+HOST = torch.device("cpu")   # where the members' generators draw (agents/stacked/base.py)
+
 
 def state_features(p: StackedParameters, prefix: str, obs: torch.Tensor) -> torch.Tensor:
     """A ``StateLayer``: state -> FC 200 -> ReLU."""
@@ -104,10 +106,11 @@ def greedy(head: MixturePolicyHead, outputs: torch.Tensor) -> torch.Tensor:
 
 
 def member_draws(draw: Callable[..., torch.Tensor], generators: Sequence[torch.Generator],
-                 *shape: int) -> torch.Tensor:
+                 *shape: int, device: torch.device = HOST) -> torch.Tensor:
     """``draw(shape, generator=g)`` (``torch.rand``, ``torch.randn``) for every member from its own
-    generator, stacked: [S, *shape]."""
-    return torch.stack([draw(shape, generator=g) for g in generators])
+    generator, stacked: [S, *shape] on ``device``. Each generator draws on the host, as its single
+    run draws, whatever the stack's device."""
+    return torch.stack([draw(shape, generator=g, device=HOST) for g in generators]).to(device)
 
 
 def bootstrapped_values(batch: Batch, generators: Sequence[torch.Generator], discarded: torch.Generator,
@@ -132,11 +135,12 @@ def sample(policy: GaussianMixture, n: int, generators: Sequence[torch.Generator
     ``GaussianMixture.sample`` draws them from torch's. A diverged member's weights (not finite)
     are drawn from as if equal: its slot is still computed and ignored, and ``torch.multinomial``
     would refuse them and stop the whole group."""
-    weights = torch.where(policy.weights.isfinite(), policy.weights, 1.0)
+    device = policy.means.device
+    weights = torch.where(policy.weights.isfinite(), policy.weights, 1.0).to(HOST)
     components = torch.stack([torch.multinomial(member, n, replacement=True, generator=g)
-                              for member, g in zip(weights, generators)])
+                              for member, g in zip(weights, generators)]).to(device)
     batch, dim = policy.weights.shape[1], policy.means.shape[-1]
-    noise = member_draws(torch.randn, generators, batch, n, dim)
+    noise = member_draws(torch.randn, generators, batch, n, dim, device=device)
     index = components.unsqueeze(-1).expand(-1, -1, -1, dim)
     means, stds = policy.means.gather(2, index), policy.stds.gather(2, index)
     return torch.clamp(means + stds * noise, policy.low, policy.high)

@@ -35,10 +35,7 @@ class StackedOptimalQ(StackedAgent):
     trained_stacks = ("q", "q_target", "optimizer")
 
     def __init__(self, members: Sequence[OptimalQ], generators: Sequence[torch.Generator] = ()):
-        self.members = list(members)  # Optimal Q draws from numpy only: no torch generator is used
-        first = self.members[0]
-        self.params = first.params
-        self.action_dim = first.action_dim
+        first = self.take_members(members)  # Optimal Q draws from numpy only: no torch generator is used
         self.grid = first.grid                     # [1, N, 1]
         self.q = StackedParameters([m.q for m in self.members])
         self.q_target = StackedParameters([m.q_target for m in self.members], requires_grad=False)
@@ -68,7 +65,7 @@ class StackedOptimalQ(StackedAgent):
     @torch.no_grad()
     def act(self, obs: np.ndarray) -> np.ndarray:
         """One exploratory action per member, from observations [S, obs_dim]."""
-        greedy = self.grid_max(self.q, torch.from_numpy(obs).unsqueeze(1))[1][:, 0]
+        greedy = self.grid_max(self.q, self.observed(obs))[1][:, 0]
         return self.with_ou_noise(greedy)
 
     @torch.no_grad()

@@ -36,10 +36,7 @@ class StackedPICNN(StackedAgent):
     trained_stacks = ("q", "q_target", "optimizer")
 
     def __init__(self, members: Sequence[PICNNAgent], generators: Sequence[torch.Generator]):
-        self.members, self.generators = list(members), list(generators)
-        first = self.members[0]
-        self.params = first.params
-        self.action_dim = first.action_dim
+        first = self.take_members(members, generators)
         self.head = first.q.head   # any member's: the box, for the action's place in it
         self.q = StackedParameters([m.q for m in self.members])
         self.q_target = StackedParameters([m.q_target for m in self.members], requires_grad=False)
@@ -66,7 +63,7 @@ class StackedPICNN(StackedAgent):
         def convex_of(x: torch.Tensor) -> torch.Tensor:   # [S x B, D] -> [S x B]
             return convex(self.head.from_unit(x.view(members, states, -1))).reshape(-1)
 
-        start = member_draws(torch.rand, generators, states, self.action_dim)
+        start = member_draws(torch.rand, generators, states, self.action_dim, device=self.device)
         x = bundle_entropy(convex_of, start.reshape(members * states, -1), self.params.bundle_iters)
         return self.head.from_unit(x).view(members, states, -1)
 
@@ -74,7 +71,7 @@ class StackedPICNN(StackedAgent):
     @torch.no_grad()
     def act(self, obs: np.ndarray) -> np.ndarray:
         """One exploratory action per member, from observations [S, obs_dim]."""
-        greedy = self.argmax(self.q, torch.from_numpy(obs).unsqueeze(1), self.generators)[:, 0]
+        greedy = self.argmax(self.q, self.observed(obs), self.generators)[:, 0]
         return self.with_ou_noise(greedy)
 
     @torch.no_grad()

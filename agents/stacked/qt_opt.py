@@ -40,11 +40,7 @@ class StackedQTOpt(StackedAgent):
     trained_stacks = ("q", "q_target", "optimizer")
 
     def __init__(self, members: Sequence[QTOpt], generators: Sequence[torch.Generator]):
-        self.members, self.generators = list(members), list(generators)
-        first = self.members[0]
-        self.params = first.params
-        self.low, self.high = first.low, first.high
-        self.action_dim = first.action_dim
+        self.take_members(members, generators)
         self.q = StackedParameters([m.q for m in self.members])
         self.q_target = StackedParameters([m.q_target for m in self.members], requires_grad=False)
         self.optimizer = StackedAdam(self.q.all(), [m.optimizer for m in self.members])
@@ -65,7 +61,8 @@ class StackedQTOpt(StackedAgent):
         """CEM on the online Q at every state of ``obs`` [S, B, obs_dim]; the last mixture, with
         weights [S, B, K] and means and stds [S, B, K, D]."""
         p, q_of = self.params, self.q_of_actions(self.q, obs)
-        uniform = member_draws(torch.rand, generators, obs.shape[1], p.num_samples, self.action_dim)
+        uniform = member_draws(torch.rand, generators, obs.shape[1], p.num_samples, self.action_dim,
+                               device=self.device)
         samples = uniform_in_box(uniform, self.low, self.high)
         for iteration in range(p.cem_iterations):
             mixture = self.fit(top_by_value(q_of(samples), samples, p.num_elites))
@@ -92,11 +89,11 @@ class StackedQTOpt(StackedAgent):
     @torch.no_grad()
     def act(self, obs: np.ndarray) -> np.ndarray:
         """One exploratory action per member, from observations [S, obs_dim]."""
-        mixture = self.search(torch.from_numpy(obs).unsqueeze(1), self.generators)
+        mixture = self.search(self.observed(obs), self.generators)
         if self.params.exploration == "ou":
             greedy = self.heaviest_mean(mixture)[:, 0]
             return self.with_ou_noise(greedy)
-        return networks.sample(mixture, 1, self.generators)[:, 0, 0].numpy()
+        return self.on_host(networks.sample(mixture, 1, self.generators)[:, 0, 0])
 
     @torch.no_grad()
     def sampled_evaluation_actions(self, obs: torch.Tensor, generators: Sequence[torch.Generator]

@@ -38,10 +38,7 @@ class StackedSoftActorCritic(StackedAgent):
     trained_stacks = ("policy", "q", "v", "v_target", "policy_optimizer", "value_optimizer")
 
     def __init__(self, members: Sequence[SoftActorCritic], generators: Sequence[torch.Generator]):
-        self.members, self.generators = list(members), list(generators)
-        first = self.members[0]
-        self.params = first.params
-        self.action_dim = first.action_dim
+        first = self.take_members(members, generators)
         self.center, self.half_range = first.policy.center, first.policy.half_range
         self.policy = StackedParameters([m.policy for m in self.members])
         self.q = StackedParameters([m.q for m in self.members])
@@ -66,7 +63,7 @@ class StackedSoftActorCritic(StackedAgent):
         """Standard normal noise [S, rows, D], each member's from its own generator (or from its
         slot of ``generators``)."""
         return member_draws(torch.randn, self.generators if generators is None else generators,
-                            rows, self.action_dim)
+                            rows, self.action_dim, device=self.device)
 
     def rsample(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         mean, log_std = self.mean_and_log_std(obs)
@@ -88,9 +85,9 @@ class StackedSoftActorCritic(StackedAgent):
     @torch.no_grad()
     def act(self, obs: np.ndarray) -> np.ndarray:
         """One sampled action per member, from observations [S, obs_dim]."""
-        mean, log_std = self.mean_and_log_std(torch.from_numpy(obs).unsqueeze(1))
+        mean, log_std = self.mean_and_log_std(self.observed(obs))
         u = mean + log_std.exp() * self.noise(1)
-        return squash_to_box(u, self.center, self.half_range)[:, 0].numpy()
+        return self.on_host(squash_to_box(u, self.center, self.half_range)[:, 0])
 
     @torch.no_grad()
     def evaluation_actions(self, obs: torch.Tensor) -> torch.Tensor:

@@ -37,12 +37,8 @@ class StackedSoftQLearning(StackedAgent):
     trained_stacks = ("q_net", "q_target", "sampler", "q_optimizer", "sampler_optimizer")
 
     def __init__(self, members: Sequence[SoftQLearning], generators: Sequence[torch.Generator]):
-        self.members, self.generators = list(members), list(generators)
-        first = self.members[0]
-        self.params = first.params
-        self.low, self.high = first.low, first.high
+        first = self.take_members(members, generators)
         self.center, self.half_range = first.center, first.half_range
-        self.action_dim = first.action_dim
         self.num_updated = first.num_updated
         self.q_net = StackedParameters([m.q_net for m in self.members])
         self.q_target = StackedParameters([m.q_target for m in self.members], requires_grad=False)
@@ -76,8 +72,9 @@ class StackedSoftQLearning(StackedAgent):
     @torch.no_grad()
     def act(self, obs: np.ndarray) -> np.ndarray:
         """One sampler output per member plus its OU noise, from observations [S, obs_dim]."""
-        states = torch.from_numpy(obs).unsqueeze(1)
-        actions = self.squash(states, member_draws(torch.randn, self.generators, 1, self.action_dim))[:, 0]
+        states = self.observed(obs)
+        noise = member_draws(torch.randn, self.generators, 1, self.action_dim, device=self.device)
+        actions = self.squash(states, noise)[:, 0]
         return self.with_ou_noise(actions)
 
     @torch.no_grad()
@@ -85,7 +82,8 @@ class StackedSoftQLearning(StackedAgent):
                                    ) -> torch.Tensor:
         """One sampler output per state of every member, [S, n, D], from observations [S, n, obs_dim]
         and each slot's evaluation generator."""
-        return self.squash(obs, member_draws(torch.randn, generators, obs.shape[1], self.action_dim))
+        noise = member_draws(torch.randn, generators, obs.shape[1], self.action_dim, device=self.device)
+        return self.squash(obs, noise)
 
     # -- learning ----------------------------------------------------------------------------------
     def update(self, batch: Batch, record: bool = False) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
@@ -103,7 +101,7 @@ class StackedSoftQLearning(StackedAgent):
         p = self.params
         with torch.no_grad():
             uniform = member_draws(torch.rand, self.generators,
-                                   batch.obs.shape[1], p.value_particles, self.action_dim)
+                                   batch.obs.shape[1], p.value_particles, self.action_dim, device=self.device)
             if batch.not_done.any():
                 next_v = soft_value(lambda a: self.q_value(self.q_target, batch.next_obs, a),
                                     uniform, self.low, self.high)
@@ -119,7 +117,7 @@ class StackedSoftQLearning(StackedAgent):
         k = self.num_updated
         states = obs.unsqueeze(2).expand(-1, -1, self.params.svgd_particles, -1)
         z = member_draws(torch.randn, self.generators,
-                         obs.shape[1], self.params.svgd_particles, self.action_dim)
+                         obs.shape[1], self.params.svgd_particles, self.action_dim, device=self.device)
         updated = self.squash(states[:, :, :k], z[:, :, :k])
         with torch.no_grad():
             fixed = self.squash(states[:, :, k:], z[:, :, k:])

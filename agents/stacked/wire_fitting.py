@@ -32,10 +32,7 @@ class StackedWireFitting(StackedAgent):
     trained_stacks = ("net", "target", "optimizer")
 
     def __init__(self, members: Sequence[WireFitting], generators: Sequence[torch.Generator] = ()):
-        self.members = list(members)  # Wire-fitting draws from numpy only: no torch generator is used
-        first = self.members[0]
-        self.params = first.params
-        self.action_dim = first.action_dim
+        first = self.take_members(members)  # Wire-fitting draws from numpy only: no torch generator is used
         self.center, self.half_range = first.net.center, first.net.half_range
         self.net = StackedParameters([m.net for m in self.members])
         self.target = StackedParameters([m.target for m in self.members], requires_grad=False)
@@ -62,7 +59,7 @@ class StackedWireFitting(StackedAgent):
     @torch.no_grad()
     def act(self, obs: np.ndarray) -> np.ndarray:
         """One exploratory action per member, from observations [S, obs_dim]."""
-        greedy = self.best_action(self.net, torch.from_numpy(obs).unsqueeze(1))[:, 0]
+        greedy = self.best_action(self.net, self.observed(obs))[:, 0]
         return self.with_ou_noise(greedy)
 
     @torch.no_grad()
