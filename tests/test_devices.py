@@ -77,6 +77,18 @@ def comparable(results) -> list:
             for member in results for r in member]
 
 
+def tensors_in(value) -> Iterator[torch.Tensor]:
+    """Every tensor in nested dicts, lists and tuples."""
+    if isinstance(value, torch.Tensor):
+        yield value
+    elif isinstance(value, dict):
+        for item in value.values():
+            yield from tensors_in(item)
+    elif isinstance(value, (list, tuple)):
+        for item in value:
+            yield from tensors_in(item)
+
+
 @contextlib.contextmanager
 def default_device(name: str) -> Iterator[None]:
     torch.set_default_device(name)
@@ -88,9 +100,10 @@ def default_device(name: str) -> Iterator[None]:
 
 @pytest.mark.parametrize("case", CASES, ids=case_id)
 def test_a_group_makes_every_tensor_on_its_stacks_device(case):
-    """A group trains, evaluates and records diagnostics with torch's default device elsewhere than
-    its stack: no tensor of a step is made on the default device, and the numbers are those of
-    the same group trained without the trap."""
+    """A group trains, evaluates, records diagnostics and writes a checkpoint with torch's default
+    device elsewhere than its stack: no tensor of a step is made on the default device, the
+    checkpoint holds host tensors only, and the numbers are those of the same group trained
+    without the trap."""
     expected = run_group(members(*case))
     with GroupRun(members(*case), device="cpu") as group:
         for run in group.runs:
@@ -98,7 +111,11 @@ def test_a_group_makes_every_tensor_on_its_stacks_device(case):
         with default_device("meta"):
             while any(group.live):
                 group.step()
+                if group.runs[0].t == 25:
+                    states = group.state_dicts()   # a checkpoint: each member written back
         results = group.results
+    assert [state["t"] for state in states] == [25, 25]
+    assert {t.device.type for t in tensors_in(states)} == {"cpu"}   # a checkpoint is the host's
     assert comparable(results) == comparable(expected)
     assert all(r.eval_steps == [0, 20, 40] for member in results for r in member)   # it evaluated
 
@@ -143,6 +160,10 @@ def test_a_stack_moves_whole_and_keeps_shared_tensors_shared():
         assert next(stack.head.parameters()).device.type == "meta"   # a copy of a member's head
         assert all(next(m.net.parameters()).device.type == "cpu" for m in stack.members)
         assert stack.to("meta") is stack
+    configs, seed = members("naf", "Bimodal", {}, [])[0]
+    with GroupRun([(configs, seed)]) as group:
+        rows, cols = group.stack.to("meta").below_diagonal   # a tuple of index tensors
+        assert rows.device.type == cols.device.type == "meta"
 
 
 def test_devices_are_checked_and_named():

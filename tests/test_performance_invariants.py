@@ -21,6 +21,8 @@ from agents.mixture import MixturePolicyHead
 from agents.networks import FusedAdam, LateFusionQ, mlp, soft_update
 from agents.replay import Batch, ReplayBuffer, StackedReplay
 from agents.stacked import stacked_agent
+from agents.stacked.networks import late_fusion_q
+from agents.stacked.parameters import StackedParameters
 from envs.batched_episodes import batched_episodes
 from envs.bimodal_episodes import BimodalEpisodes
 from envs.pendulum_episodes import PendulumEpisodes
@@ -325,6 +327,41 @@ def test_gradient_ascent_with_the_late_fusion_gradient_is_ascent_with_autograds(
     fast = ascend_q(values, start, low, high, steps=10, lr=0.1, tol=1e-4)
     # A plain function: no gradient of its own.
     plain = ascend_q(lambda a: values(a), start, low, high, steps=10, lr=0.1, tol=1e-4)
+    assert not torch.equal(fast, start) and bits(fast.numpy()) == bits(plain.numpy())
+
+
+def stacked_late_fusion(action_dim: int, members: int = 3):
+    """The stacked late-fusion values of ``members`` heads at 32 states each, and their head."""
+    heads = []
+    for _ in range(members):
+        head = LateFusionQ(200, action_dim)
+        head.fuse.weight.data *= 3    # many pre-activations on both sides of 0 (the ReLU's mask)
+        heads.append(torch.nn.ModuleDict({"head": head}))
+    p = StackedParameters(heads)
+    features = torch.relu(torch.randn(members, 32, 200))
+    return late_fusion_q(p, "head", features, action_dim)
+
+
+@pytest.mark.parametrize("action_dim, shape", [(1, (32, 30)), (6, (32, 30)), (1, (32,)), (6, (32,))])
+def test_the_stacks_late_fusion_action_gradient_is_autograds(action_dim, shape):
+    """Actor-Expert+'s ascent in a group takes the stack's dQ/da: autograd's numbers, bit for bit."""
+    torch.manual_seed(7)
+    values = stacked_late_fusion(action_dim)
+    actions = torch.rand(3, *shape, action_dim) * 4 - 2
+    actions.view(-1, action_dim)[0] = float("nan")     # NaN passes through both the same way
+    a_var = actions.clone().requires_grad_(True)
+    (expected,) = torch.autograd.grad(values(a_var).sum(), a_var)
+    assert bits(values.action_gradient(actions).numpy()) == bits(expected.numpy())
+
+
+@pytest.mark.parametrize("action_dim", [1, 6])
+def test_a_stacks_gradient_ascent_is_ascent_with_autograds(action_dim):
+    torch.manual_seed(8)
+    values = stacked_late_fusion(action_dim)
+    low, high = -torch.ones(action_dim), torch.ones(action_dim)
+    start = torch.rand(3, 32, 30, action_dim) * 2 - 1
+    fast = ascend_q(values, start, low, high, steps=10, lr=0.1, tol=1e-4)
+    plain = ascend_q(lambda a: values(a), start, low, high, steps=10, lr=0.1, tol=1e-4)   # autograd's
     assert not torch.equal(fast, start) and bits(fast.numpy()) == bits(plain.numpy())
 
 

@@ -146,10 +146,11 @@ def _moved(value: Any, device: torch.device, moved: dict[int, Any]) -> Any:
         result: Any = value.detach().to(device).requires_grad_(value.requires_grad)
     elif isinstance(value, nn.Module):
         result = copy.deepcopy(value).to(device)
-    elif isinstance(value, (list, tuple)):
+    elif isinstance(value, list):
+        result = [_moved(item, device, moved) for item in value]
+    elif isinstance(value, tuple):   # a plain tuple, or a named one (rebuilt field by field)
         items = [_moved(item, device, moved) for item in value]
-        result = items if isinstance(value, list) else type(value)(items) if type(value) is tuple \
-            else type(value)(*items)
+        result = type(value)(*items) if hasattr(value, "_fields") else tuple(items)
     elif isinstance(value, dict):
         result = {key: _moved(item, device, moved) for key, item in value.items()}
     elif hasattr(value, "__dict__") and type(value).__module__.startswith("agents.stacked"):

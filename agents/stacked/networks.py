@@ -9,6 +9,7 @@ from typing import Callable, Sequence
 import torch
 from torch.nn import functional as F
 
+from agents.fast.layer_backward import relu_backward
 from agents.mixture import GaussianMixture, MixturePolicyHead
 from agents.picnn_network import PICNNHead, negative_entropy
 from agents.replay import Batch
@@ -25,28 +26,60 @@ def state_features(p: StackedParameters, prefix: str, obs: torch.Tensor) -> torc
 
 
 def late_fusion_q(p: StackedParameters, prefix: str, features: torch.Tensor, action_dim: int
-                  ) -> Callable[[torch.Tensor], torch.Tensor]:
+                  ) -> "LateFusionValues":
     """A ``LateFusionQ`` at states with features [S, B, F], as a function of actions [S, B, D] or
-    [S, B, N, D], giving [S, B] or [S, B, N]: the fused layer's state part W_s f + b is computed
-    once and broadcast over the N actions of each state."""
-    w_state, w_action = p[prefix + ".fuse.weight"].split([features.shape[-1], action_dim], dim=1)
-    state_part = torch.baddbmm(p[prefix + ".fuse.bias"], features, w_state)    # [S, B, 200]
+    [S, B, N, D], giving [S, B] or [S, B, N]."""
+    return LateFusionValues(p, prefix, features, action_dim)
 
-    def q(actions: torch.Tensor) -> torch.Tensor:
+
+class LateFusionValues:
+    """Q of every member's late-fusion head at fixed states, as a function of the actions
+    (``agents.networks.ActionValues`` for a stack): the fused layer's state part W_s f + b is
+    computed once and broadcast over the N actions of each state. ``action_gradient`` gives dQ/da
+    without building a graph, as autograd computes it (the gradient ascent's fast path)."""
+
+    def __init__(self, p: StackedParameters, prefix: str, features: torch.Tensor, action_dim: int):
+        self.p, self.prefix, self.action_dim = p, prefix, action_dim
+        w_state, self.w_action = p[prefix + ".fuse.weight"].split([features.shape[-1], action_dim], dim=1)
+        self.state_part = torch.baddbmm(p[prefix + ".fuse.bias"], features, w_state)    # [S, B, 200]
+
+    def pre_activation(self, actions: torch.Tensor, in_place: bool = False) -> torch.Tensor:
+        """W_s f + b + W_a a for actions [S, B, (N,) D], [S, B, (N,) 200]; ``in_place``: summed
+        into the action part's own memory."""
         members = actions.shape[0]
-        rows = actions.reshape(members, -1, action_dim)
+        rows = actions.reshape(members, -1, self.action_dim)
         # One action dimension: an outer product, a third of a batched product's time.
-        action_part = rows * w_action if action_dim == 1 else torch.bmm(rows, w_action)
-        per_state = state_part.unsqueeze(-2) if actions.dim() == 4 else state_part
+        action_part = rows * self.w_action if self.action_dim == 1 else torch.bmm(rows, self.w_action)
+        per_state = self.state_part.unsqueeze(-2) if actions.dim() == 4 else self.state_part
         hidden = action_part.view(*actions.shape[:-1], -1)
+        return hidden.add_(per_state) if in_place else hidden + per_state
+
+    def __call__(self, actions: torch.Tensor) -> torch.Tensor:
+        members = actions.shape[0]
         # Without a graph (a ranking of sampled actions: [S, B, N, 200] activations), the fused
         # layer is summed, rectified and weighed in the action part's own memory: the same
         # numbers in half the time. With one, autograd needs each intermediate as it was.
         in_place = not torch.is_grad_enabled()
-        hidden = F.relu(hidden.add_(per_state), inplace=True) if in_place else F.relu(hidden + per_state)
-        values = linear(hidden.view(members, -1, hidden.shape[-1]), p, prefix + ".out", overwrite=in_place)
+        hidden = F.relu(self.pre_activation(actions, in_place), inplace=in_place)
+        values = linear(hidden.view(members, -1, hidden.shape[-1]), self.p, self.prefix + ".out",
+                        overwrite=in_place)
         return values.view(actions.shape[:-1])
-    return q
+
+    @torch.no_grad()
+    def action_gradient(self, actions: torch.Tensor) -> torch.Tensor:
+        """d(sum of Q)/da for every action, shaped as ``actions``: autograd's operations for
+        ``self(actions).sum()`` in its order, so its numbers bit for bit. The output layer's
+        backward passes its weight row to every row; the ReLU's passes it where the fused layer
+        is positive; the fused layer's maps it back through W_a."""
+        members = actions.shape[0]
+        pre = self.pre_activation(actions).view(members, -1, self.w_action.shape[-1])   # [S, R, 200]
+        out_row = self.p[self.prefix + ".out.weight"].transpose(1, 2).expand_as(pre)
+        passed = relu_backward(out_row, pre)
+        if self.action_dim == 1:   # the outer product's backward: a sum along each row
+            grad = (passed * self.w_action).sum(-1, keepdim=True)
+        else:
+            grad = passed.bmm(self.w_action.transpose(1, 2))
+        return grad.view(actions.shape)
 
 
 def picnn_q(p: StackedParameters, prefix: str, obs: torch.Tensor, features: torch.Tensor,
