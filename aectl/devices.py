@@ -15,14 +15,20 @@ from typing import TYPE_CHECKING
 if TYPE_CHECKING:
     import torch
 
-DEVICE_NAME = re.compile(r"cpu|cuda(:\d+)?")
+_DEVICE_NAME = re.compile(r"cpu|cuda(:\d+)?")
+
+
+def check_device_name(name: str) -> None:
+    """A ValueError unless ``name`` is cpu, cuda or cuda:N, whether or not this machine has it
+    (``aectl slurm`` writes a script for other machines)."""
+    if not _DEVICE_NAME.fullmatch(name):
+        raise ValueError(f"--device must be cpu, cuda or cuda:N, got {name!r}")
 
 
 def resolve_device(name: str) -> "torch.device":
     """The torch device ``name`` names, checked to be one this machine has; a ValueError that says
     why not otherwise. Choosing a GPU also makes its arithmetic reproducible (``reproducible_on``)."""
-    if not DEVICE_NAME.fullmatch(name):
-        raise ValueError(f"--device must be cpu, cuda or cuda:N, got {name!r}")
+    check_device_name(name)
     import torch  # here, not at import: a worker on the host needs no torch to claim its jobs
 
     device = torch.device(name)

@@ -111,6 +111,7 @@ class GroupRun:
         idle = [copy.deepcopy(agents[-1]) for _ in range(width - len(agents))]
         idle_generators = [generator_at(self.generators[-1].get_state()) for _ in idle]
         stack = stacked_agent(agents + idle, self.generators + idle_generators)
+        # Checked here, in the process that computes: a GPU's reproducible settings are per process.
         self.stack = stack.to(resolve_device(device))
         self.live = [not run.finished for run in self.runs]
 

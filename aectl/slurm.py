@@ -24,7 +24,7 @@ import sys
 from pathlib import Path
 
 from aectl.checkpoint import CHECKPOINTS_ENV, checkpoint_dir
-from aectl.devices import DEVICE_NAME
+from aectl.devices import check_device_name
 
 SIGNAL_LEAD_S = 120          # Slurm warns the batch shell this long before the time limit
 MAX_MARGIN_S = 300           # the worker stops this long before the limit (less for short limits)
@@ -119,8 +119,10 @@ class ArrayOptions:
             raise SlurmError(f"bad --mem-per-cpu {self.mem_per_cpu!r}: use a number with K, M, G or T, "
                              "e.g. 2G")
         parse_time(self.time)
-        if not DEVICE_NAME.fullmatch(self.device):   # whether a node has one is the node's to say
-            raise SlurmError(f"--device must be cpu, cuda or cuda:N, got {self.device!r}")
+        try:
+            check_device_name(self.device)   # whether a node has that device is the node's to say
+        except ValueError as error:
+            raise SlurmError(str(error)) from None
         for option in self.sbatch_options:
             if not option.startswith("--"):
                 raise SlurmError(f"bad sbatch option {option!r}: write it as --name=value")

@@ -46,7 +46,7 @@ from sqlalchemy.exc import SQLAlchemyError
 from aectl import queue
 from aectl.checkpoint import DEFAULT_INTERVAL_S, CheckpointStore
 from aectl.db import DatabaseError
-from aectl.devices import describe_device, resolve_device
+from aectl.devices import describe_device
 from aectl.outages import DEFAULT_LIMIT_S, GaveUp, Outages
 from aectl.progress import Progress, ProgressReader, eta_text, running_summary
 
@@ -478,7 +478,6 @@ def work_loop(options: WorkerOptions, stop: StopRequest, slots: JobSlots, tally:
               log: Callable[[str], None]) -> None:
     """Claim and run jobs until the queue is empty (or forever with --wait), a stop, or a limit."""
     engine = queue.open_queue(options.url)
-    resolve_device(options.device)  # in every process: a GPU's deterministic settings are per process
     worker_id = new_worker_id()
     store = CheckpointStore.for_database(options.url)  # once per process
     store.remove_stale_temporaries()  # left by workers killed mid-save
